@@ -1,0 +1,7 @@
+"""RIDE: relocalization-informed dense metric depth from a 3D Gaussian Splatting map.
+
+The core library. It never imports torch, ``service``, ``models`` or ``export`` at import time
+(ARCHITECTURE.md §2; checked by tests/test_layering.py).
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,100 @@
+"""Benchmarks (``ride bench …``): medians and p95 after warm-up, with a baseline from the same
+run so that ratios survive a noisy machine. Results are printed as a table and written as JSON
+together with the machine, versions, git sha and config."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ride.geometry import make_K, scale_intrinsics
+from ride.renderer import RenderConfig, render
+
+
+def time_call(fn: Callable[[], object], repeats: int, warmup: int = 2) -> np.ndarray:
+    """Wall-clock times (ms) of ``repeats`` calls after ``warmup`` untimed calls."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1e3)
+    return np.asarray(out)
+
+
+def environment() -> dict:
+    """Machine, versions and git sha for a benchmark record."""
+    import numba
+
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).parent, timeout=5).stdout.strip() or None
+    except (OSError, subprocess.TimeoutExpired):
+        sha = None
+    return {
+        "machine": platform.machine(), "processor": platform.processor(), "cpus": os.cpu_count(),
+        "python": platform.python_version(), "numpy": np.__version__, "numba": numba.__version__,
+        "numba_threads": numba.get_num_threads(), "git_sha": sha,
+        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def bench_render(cases: list[tuple[int, int, int]], *, repeats: int = 20, seed: int = 0,
+                 reference_case: tuple[int, int, int] = (2000, 64, 48)) -> dict:
+    """Time ``render`` on synthetic-world maps. cases: (gaussians, width, height).
+
+    The camera is the synthetic world's typical view; intrinsics are 525 px focal length at
+    640×480 scaled to each size. The reference renderer is timed once per repeat on a small
+    case beside the fast one so that the speed-up is a ratio from one run.
+    """
+    from ride.render_reference import render_reference
+    from ride.synth import synth_map
+
+    K640 = make_K(525.0, 525.0, 319.5, 239.5)
+    rows = []
+    maps: dict[int, tuple] = {}
+    for n, W, H in cases:
+        if n not in maps:
+            maps[n] = synth_map(seed, n)
+        gmap, T_cw = maps[n]
+        K = scale_intrinsics(K640, W / 640.0, H / 480.0)
+        ms = time_call(lambda: render(gmap, T_cw, K, W, H), repeats)
+        rows.append({"gaussians": len(gmap), "width": W, "height": H,
+                     "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
+                     "visible": render(gmap, T_cw, K, W, H).n_visible})
+    n, W, H = reference_case
+    gmap, T_cw = synth_map(seed, n)
+    K = scale_intrinsics(K640, W / 640.0, H / 480.0)
+    fast = time_call(lambda: render(gmap, T_cw, K, W, H), repeats)
+    ref = time_call(lambda: render_reference(gmap, T_cw, K, W, H), 3, warmup=0)
+    reference = {"gaussians": len(gmap), "width": W, "height": H,
+                 "fast_median_ms": float(np.median(fast)), "reference_median_ms": float(np.median(ref)),
+                 "speedup": float(np.median(ref) / np.median(fast))}
+    return {"bench": "render", "env": environment(), "config": asdict(RenderConfig()),
+            "repeats": repeats, "rows": rows, "reference": reference}
+
+
+def format_render_table(result: dict) -> str:
+    lines = [f"{'gaussians':>10} {'size':>9} {'visible':>8} {'median ms':>10} {'p95 ms':>8}"]
+    for r in result["rows"]:
+        lines.append(f"{r['gaussians']:>10} {r['width']:>4}x{r['height']:<4} {r['visible']:>8} "
+                     f"{r['median_ms']:>10.1f} {r['p95_ms']:>8.1f}")
+    ref = result["reference"]
+    lines.append(f"reference (per-pixel numpy) on {ref['gaussians']} Gaussians at "
+                 f"{ref['width']}x{ref['height']}: {ref['reference_median_ms']:.0f} ms vs fast "
+                 f"{ref['fast_median_ms']:.2f} ms -> {ref['speedup']:.0f}x")
+    return "\n".join(lines)
+
+
+def write_json(result: dict, path: str | Path) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(result, indent=2) + "\n")

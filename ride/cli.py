@@ -1,0 +1,177 @@
+"""The ``ride`` command line. Each subcommand imports what it needs when it runs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from ride.errors import RideError
+
+log = logging.getLogger("ride")
+
+
+def _cmd_synth(a: argparse.Namespace) -> int:
+    from ride.synth import generate_sequence
+
+    t0 = time.perf_counter()
+    out = generate_sequence(a.seed, a.out, n_frames=a.frames, width=a.width, height=a.height,
+                            fps=a.fps, n_gaussians=a.gaussians, progress=not a.quiet)
+    meta = json.loads((Path(out) / "synth.json").read_text())
+    print(f"wrote {out}: {a.frames} frames {a.width}x{a.height} @ {a.fps:g} Hz, "
+          f"world {meta.get('world_gaussians')} Gaussians, map {meta.get('map_gaussians')} "
+          f"({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _cmd_map_build(a: argparse.Namespace) -> int:
+    from ride.mapping import build_map
+    from ride.ply import write_ply
+    from ride.sequence import Sequence
+
+    t0 = time.perf_counter()
+    gmap = build_map(Sequence(a.seq), every=a.every, progress=not a.quiet)
+    write_ply(a.out, gmap)
+    print(f"wrote {a.out}: {len(gmap)} Gaussians from every {a.every}th frame "
+          f"({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _cmd_map_eval(a: argparse.Namespace) -> int:
+    from ride.map_eval import evaluate_map
+    from ride.ply import read_ply
+    from ride.sequence import Sequence
+
+    res = evaluate_map(Sequence(a.seq), read_ply(a.map), every=a.every, alpha_min=a.alpha_min)
+    res = {"sequence": str(a.seq), "map": str(a.map), **res}
+    print(f"frames {res['frames_evaluated']}  abs_rel {res['abs_rel']:.4f}  "
+          f"coverage {res['coverage']:.3f}  psnr {res['psnr']:.2f} dB")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+def _cmd_map_info(a: argparse.Namespace) -> int:
+    from ride.ply import read_ply
+
+    gmap = read_ply(a.map)
+    lo, hi = gmap.bounds()
+    print(f"{a.map}: {len(gmap)} Gaussians, SH degree {gmap.sh_degree}, bounds "
+          f"[{lo[0]:.2f} {lo[1]:.2f} {lo[2]:.2f}] .. [{hi[0]:.2f} {hi[1]:.2f} {hi[2]:.2f}] m, "
+          f"median scale {float(gmap.scales.max(1).mean()) * 1000:.1f} mm, "
+          f"mean opacity {float(gmap.opacities.mean()):.2f}")
+    return 0
+
+
+def _cmd_render(a: argparse.Namespace) -> int:
+    import cv2
+    import numpy as np
+
+    from ride.ply import read_ply
+    from ride.renderer import render
+    from ride.sequence import Sequence
+
+    seq = Sequence(a.seq)
+    cam, frame = seq.camera, seq[a.frame]
+    out = render(read_ply(a.map), frame.T_cw, cam.K, cam.width, cam.height)
+    rgb = (out.rgb * 255 + 0.5).astype(np.uint8)
+    d = out.depth
+    dmax = float(np.percentile(d[out.alpha > 0.5], 99)) if (out.alpha > 0.5).any() else 1.0
+    dcol = cv2.applyColorMap((np.clip(d / dmax, 0, 1) * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    dcol[out.alpha < 0.5] = 0
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(a.out, np.concatenate([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), dcol], axis=1))
+    print(f"wrote {a.out} (rgb | depth 0..{dmax:.2f} m), {out.n_visible} visible Gaussians")
+    return 0
+
+
+def _cmd_bench_render(a: argparse.Namespace) -> int:
+    from ride.bench import bench_render, format_render_table, write_json
+
+    cases = [(100_000, 320, 240), (300_000, 640, 480)] if not a.quick else [(20_000, 160, 120)]
+    res = bench_render(cases, repeats=a.repeats)
+    print(format_render_table(res))
+    if a.json:
+        write_json(res, a.json)
+    return 0
+
+
+def _cmd_demo(a: argparse.Namespace) -> int:
+    from ride.demo import run_demo
+
+    return run_demo(Path(a.out), n_frames=a.frames, seed=a.seed)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ride", description="RIDE: dense metric depth from a 3DGS map")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("synth", help="generate a synthetic world, its degraded map and a route")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True)
+    s.add_argument("--frames", type=int, default=200)
+    s.add_argument("--width", type=int, default=640)
+    s.add_argument("--height", type=int, default=480)
+    s.add_argument("--fps", type=float, default=15.0)
+    s.add_argument("--gaussians", type=int, default=300_000, help="static world size")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(fn=_cmd_synth)
+
+    m = sub.add_parser("map", help="build, evaluate or inspect 3DGS maps").add_subparsers(dest="map_cmd", required=True)
+    b = m.add_parser("build", help="fuse an RGB-D sequence into a Gaussian map")
+    b.add_argument("seq")
+    b.add_argument("--every", type=int, default=10, help="use every K-th frame")
+    b.add_argument("--out", required=True)
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(fn=_cmd_map_build)
+    e = m.add_parser("eval", help="render a map at a sequence's held-out frames against its depth")
+    e.add_argument("seq")
+    e.add_argument("--map", required=True)
+    e.add_argument("--every", type=int, default=10, help="frames ≡ 0 mod K were used to build; skip them")
+    e.add_argument("--alpha-min", type=float, default=0.5)
+    e.add_argument("--json")
+    e.set_defaults(fn=_cmd_map_eval)
+    i = m.add_parser("info", help="print a map's size, SH degree and bounds")
+    i.add_argument("map")
+    i.set_defaults(fn=_cmd_map_info)
+
+    r = sub.add_parser("render", help="render a map at a sequence frame's pose to a PNG")
+    r.add_argument("--map", required=True)
+    r.add_argument("--seq", required=True)
+    r.add_argument("--frame", type=int, default=0)
+    r.add_argument("--out", required=True)
+    r.set_defaults(fn=_cmd_render)
+
+    bn = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_cmd", required=True)
+    br = bn.add_parser("render", help="CPU renderer speed on synthetic-world maps")
+    br.add_argument("--repeats", type=int, default=20)
+    br.add_argument("--quick", action="store_true", help="one small case (smoke run)")
+    br.add_argument("--json")
+    br.set_defaults(fn=_cmd_bench_render)
+
+    d = sub.add_parser("demo", help="the main job on an embedded default (nothing to download)")
+    d.add_argument("--out", default="out/demo")
+    d.add_argument("--frames", type=int, default=60)
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(fn=_cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.fn(args)
+    except RideError as e:
+        print(f"ride: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

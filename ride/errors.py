@@ -1,0 +1,26 @@
+"""One error hierarchy for the whole project (STYLE.md: boundaries and errors).
+
+Algorithmic failures (too few matches, ...) are results, not exceptions; these classes are for
+bad input, bad configuration and broken infrastructure.
+"""
+
+
+class RideError(Exception):
+    """Base of every error RIDE raises on purpose."""
+
+
+class InvalidInputError(RideError, ValueError):
+    """Input that fails validation: wrong shape, dtype, non-finite values, bad pose, bad K."""
+
+
+class ConfigError(RideError, ValueError):
+    """A configuration value out of range or an unknown configuration key."""
+
+
+class MapFormatError(RideError, ValueError):
+    """A 3DGS map file that cannot be read: malformed header, truncated body, missing fields,
+    non-finite values, or an empty map. The message names the file."""
+
+
+class SequenceFormatError(RideError, ValueError):
+    """An RGB-D sequence folder that does not follow the TUM layout."""
