@@ -15,7 +15,8 @@ from typing import Callable
 
 import numpy as np
 
-from ride.geometry import make_K, scale_intrinsics
+from ride.gaussians import GaussianMap
+from ride.geometry import look_at, make_K, scale_intrinsics
 from ride.renderer import RenderConfig, render
 
 
@@ -48,11 +49,20 @@ def environment() -> dict:
     }
 
 
+def corner_view(gmap: GaussianMap) -> np.ndarray:
+    """A hard view: ``T_cw`` from 0.6 m inside one corner of the map's bounds, 1.4 m up, looking
+    at the far corner, so most of the room is in view."""
+    lo, hi = np.percentile(gmap.means, 1, axis=0), np.percentile(gmap.means, 99, axis=0)
+    eye = np.array([lo[0] + 0.6, lo[1] + 0.6, lo[2] + 1.4])
+    return look_at(eye, [hi[0] - 0.6, hi[1] - 0.6, lo[2] + 1.0])
+
+
 def bench_render(cases: list[tuple[int, int, int]], *, repeats: int = 20, seed: int = 0,
                  reference_case: tuple[int, int, int] = (2000, 64, 48)) -> dict:
     """Time ``render`` on synthetic-world maps. cases: (gaussians, width, height).
 
-    The camera is the synthetic world's typical view; intrinsics are 525 px focal length at
+    Each case is timed at two views: ``route`` (the synthetic route's first pose, a typical
+    robot view) and ``corner`` (most of the room in view, the worst case). Intrinsics are 525 px focal length at
     640×480 scaled to each size. The reference renderer is timed once per repeat on a small
     case beside the fast one so that the speed-up is a ratio from one run.
     """
@@ -65,12 +75,13 @@ def bench_render(cases: list[tuple[int, int, int]], *, repeats: int = 20, seed: 
     for n, W, H in cases:
         if n not in maps:
             maps[n] = synth_map(seed, n)
-        gmap, T_cw = maps[n]
+        gmap, T_route = maps[n]
         K = scale_intrinsics(K640, W / 640.0, H / 480.0)
-        ms = time_call(lambda: render(gmap, T_cw, K, W, H), repeats)
-        rows.append({"gaussians": len(gmap), "width": W, "height": H,
-                     "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
-                     "visible": render(gmap, T_cw, K, W, H).n_visible})
+        for view, T_cw in (("route", T_route), ("corner", corner_view(gmap))):
+            ms = time_call(lambda: render(gmap, T_cw, K, W, H), repeats)
+            rows.append({"gaussians": len(gmap), "width": W, "height": H, "view": view,
+                         "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
+                         "visible": render(gmap, T_cw, K, W, H).n_visible})
     n, W, H = reference_case
     gmap, T_cw = synth_map(seed, n)
     K = scale_intrinsics(K640, W / 640.0, H / 480.0)
@@ -84,9 +95,9 @@ def bench_render(cases: list[tuple[int, int, int]], *, repeats: int = 20, seed: 
 
 
 def format_render_table(result: dict) -> str:
-    lines = [f"{'gaussians':>10} {'size':>9} {'visible':>8} {'median ms':>10} {'p95 ms':>8}"]
+    lines = [f"{'gaussians':>10} {'size':>9} {'view':>7} {'visible':>8} {'median ms':>10} {'p95 ms':>8}"]
     for r in result["rows"]:
-        lines.append(f"{r['gaussians']:>10} {r['width']:>4}x{r['height']:<4} {r['visible']:>8} "
+        lines.append(f"{r['gaussians']:>10} {r['width']:>4}x{r['height']:<4} {r['view']:>7} {r['visible']:>8} "
                      f"{r['median_ms']:>10.1f} {r['p95_ms']:>8.1f}")
     ref = result["reference"]
     lines.append(f"reference (per-pixel numpy) on {ref['gaussians']} Gaussians at "
