@@ -45,7 +45,8 @@ def _cmd_map_eval(a: argparse.Namespace) -> int:
     from ride.ply import read_ply
     from ride.sequence import Sequence
 
-    res = evaluate_map(Sequence(a.seq), read_ply(a.map), every=a.every, alpha_min=a.alpha_min)
+    res = evaluate_map(Sequence(a.seq), read_ply(a.map), every=a.every, alpha_min=a.alpha_min,
+                       step=a.step, progress=not a.quiet)
     res = {"sequence": str(a.seq), "map": str(a.map), **res}
     print(f"frames {res['frames_evaluated']}  abs_rel {res['abs_rel']:.4f}  "
           f"coverage {res['coverage']:.3f}  psnr {res['psnr']:.2f} dB")
@@ -134,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--map", required=True)
     e.add_argument("--every", type=int, default=10, help="frames ≡ 0 mod K were used to build; skip them")
     e.add_argument("--alpha-min", type=float, default=0.5)
+    e.add_argument("--step", type=int, default=5, help="evaluate every STEP-th held-out frame (1 = all)")
+    e.add_argument("--quiet", action="store_true")
     e.add_argument("--json")
     e.set_defaults(fn=_cmd_map_eval)
     i = m.add_parser("info", help="print a map's size, SH degree and bounds")
