@@ -101,6 +101,38 @@ def _cmd_bench_render(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reloc_eval(a: argparse.Namespace) -> int:
+    from ride.matching import MATCHER_NAMES, make_matcher
+    from ride.ply import read_ply
+    from dataclasses import asdict
+
+    from ride.reloc import LocalizerConfig, PnPConfig
+    from ride.reloc.evaluate import evaluate_matcher, format_table
+    from ride.sequence import Sequence
+    from ride.bench import environment
+
+    seq, gmap = Sequence(a.seq), read_ply(a.map)
+    names = list(MATCHER_NAMES) if a.matcher == "all" else a.matcher.split(",")
+    frames = list(range(0, len(seq), a.every))
+    if a.max_frames:
+        frames = frames[: a.max_frames]
+    result = {"sequence": str(a.seq), "map": str(a.map), "noise_t_m": a.noise_t, "noise_r_deg": a.noise_r,
+              "seed": a.seed, "frames": frames, "env": environment(), "matchers": {}}
+    config = LocalizerConfig(pnp=PnPConfig(method=a.pnp_method, refine=a.pnp_refine),
+                             second_pass=a.second_pass)
+    result["config"] = asdict(config)
+    for name in names:
+        matcher = make_matcher(name)
+        result["matchers"][name] = evaluate_matcher(seq, gmap, matcher, noise_t_m=a.noise_t,
+                                                    noise_r_deg=a.noise_r, seed=a.seed, frames=frames,
+                                                    config=config, progress=not a.quiet)
+    print(format_table(result))
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
 def _cmd_demo(a: argparse.Namespace) -> int:
     from ride.demo import run_demo
 
@@ -108,6 +140,9 @@ def _cmd_demo(a: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ride.reloc import LocalizerConfig, PnPConfig
+
+    PNP_DEFAULTS, LOC_DEFAULTS = PnPConfig(), LocalizerConfig()
     p = argparse.ArgumentParser(prog="ride", description="RIDE: dense metric depth from a 3DGS map")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)
@@ -156,6 +191,24 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--quick", action="store_true", help="one small case (smoke run)")
     br.add_argument("--json")
     br.set_defaults(fn=_cmd_bench_render)
+
+    rl = sub.add_parser("reloc", help="relocalization front end").add_subparsers(dest="reloc_cmd", required=True)
+    re_ = rl.add_parser("eval", help="relocalize a sequence from noisy coarse poses, per matcher")
+    re_.add_argument("seq")
+    re_.add_argument("--map", required=True)
+    re_.add_argument("--matcher", default="all", help="a name, a comma list, or 'all'")
+    re_.add_argument("--noise-t", type=float, default=0.05, help="coarse pose translation error (m)")
+    re_.add_argument("--noise-r", type=float, default=2.0, help="coarse pose rotation error (deg)")
+    re_.add_argument("--seed", type=int, default=0)
+    re_.add_argument("--every", type=int, default=1, help="use every K-th frame")
+    re_.add_argument("--max-frames", type=int, default=0)
+    re_.add_argument("--pnp-method", default=PNP_DEFAULTS.method, help="sqpnp | epnp | iterative | usac_magsac | usac_accurate")
+    re_.add_argument("--pnp-refine", default=PNP_DEFAULTS.refine, help="lm | vvs | none")
+    re_.add_argument("--second-pass", action=argparse.BooleanOptionalAction, default=LOC_DEFAULTS.second_pass,
+                     help="render again at the refined pose and re-match")
+    re_.add_argument("--quiet", action="store_true")
+    re_.add_argument("--json")
+    re_.set_defaults(fn=_cmd_reloc_eval)
 
     d = sub.add_parser("demo", help="the main job on an embedded default (nothing to download)")
     d.add_argument("--out", default="out/demo")
