@@ -136,6 +136,34 @@ def _project(means, cov3d, opac, sh, R, t, campos, fx, fy, cx, cy, W, H,
 
 
 @nb.njit(cache=True)
+def _depth_order(vis, depth):
+    """Indices ``vis`` sorted by ``depth`` (all > 0), stable: an LSD radix sort on the float32
+    bit patterns (positive IEEE floats order like their bits), 3 passes of 11 bits."""
+    n = vis.shape[0]
+    keys = np.empty(n, np.uint32)
+    for k in range(n):
+        keys[k] = np.uint32(np.float32(depth[vis[k]]).view(np.uint32))
+    idx = vis.astype(np.int32)
+    tmp_k = np.empty_like(keys)
+    tmp_i = np.empty_like(idx)
+    for shift in (0, 11, 22):
+        count = np.zeros(2049, np.int64)
+        for k in range(n):
+            count[((keys[k] >> shift) & 2047) + 1] += 1
+        for b in range(2048):
+            count[b + 1] += count[b]
+        for k in range(n):
+            d = (keys[k] >> shift) & 2047
+            j = count[d]
+            tmp_k[j] = keys[k]
+            tmp_i[j] = idx[k]
+            count[d] = j + 1
+        keys, tmp_k = tmp_k, keys
+        idx, tmp_i = tmp_i, idx
+    return idx
+
+
+@nb.njit(cache=True)
 def _bin(order, box, tile, n_tx, n_ty):
     """Tile lists from depth-ordered visible Gaussians. Returns (offsets [n_tiles+1], ids)."""
     n_tiles = n_tx * n_ty
@@ -161,17 +189,20 @@ def _bin(order, box, tile, n_tx, n_ty):
 @nb.njit(cache=True, parallel=True, fastmath=True)
 def _rasterise(offsets, ids, geo, rgb, box, opac, tile, n_tx, n_ty, W, H,
                cutoff, alpha_min, alpha_max, T_min, out_rgb, out_depth, out_T):
+    # float32 throughout the per-pixel loop (expf instead of exp, half the bandwidth); the
+    # per-Gaussian values are cast once per tile entry.
     n_tiles = n_tx * n_ty
-    pcut = 0.5 * cutoff * cutoff
+    pcut = np.float32(0.5 * cutoff * cutoff)
+    a_min, a_max, t_min = np.float32(alpha_min), np.float32(alpha_max), np.float32(T_min)
+    one, half = np.float32(1.0), np.float32(0.5)
     for ti in nb.prange(n_tiles):
         tx0 = (ti % n_tx) * tile
         ty0 = (ti // n_tx) * tile
         tw = min(tile, W - tx0)
         th = min(tile, H - ty0)
         T = np.ones((th, tw), np.float32)
-        C = np.zeros((th, tw, 3), np.float32)
+        C = np.zeros((3, th, tw), np.float32)
         D = np.zeros((th, tw), np.float32)
-        done = np.zeros((th, tw), np.bool_)
         n_left = th * tw
         for k in range(offsets[ti], offsets[ti + 1]):
             i = ids[k]
@@ -179,39 +210,47 @@ def _rasterise(offsets, ids, geo, rgb, box, opac, tile, n_tx, n_ty, W, H,
             x1 = min(box[i, 2], tx0 + tw - 1) - tx0
             y0 = max(box[i, 1], ty0) - ty0
             y1 = min(box[i, 3], ty0 + th - 1) - ty0
-            u, v, z = geo[i, 0], geo[i, 1], geo[i, 2]
-            ca, cb, cc = geo[i, 3], geo[i, 4], geo[i, 5]
+            u = np.float32(geo[i, 0] - tx0)   # centre relative to the tile origin
+            v = np.float32(geo[i, 1] - ty0)
+            z = np.float32(geo[i, 2])
+            ca, cb, cc = np.float32(geo[i, 3]), np.float32(geo[i, 4]), np.float32(geo[i, 5])
             o = opac[i]
             r, g, b = rgb[i, 0], rgb[i, 1], rgb[i, 2]
             for py in range(y0, y1 + 1):
-                dy = ty0 + py - v
+                dy = np.float32(py) - v
+                hy = half * cc * dy * dy
+                by = cb * dy
                 for px in range(x0, x1 + 1):
-                    if done[py, px]:
-                        continue
-                    dx = tx0 + px - u
-                    p = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    t_old = T[py, px]
+                    if t_old < t_min:
+                        continue  # saturated pixel (T is set to 0 when it stops)
+                    dx = np.float32(px) - u
+                    p = half * ca * dx * dx + hy + by * dx
                     if p > pcut:
                         continue
-                    a = min(alpha_max, o * math.exp(-p))
-                    if a < alpha_min:
+                    a = min(a_max, o * math.exp(-p))
+                    if a < a_min:
                         continue
-                    t_old = T[py, px]
-                    t_new = t_old * (1.0 - a)
-                    if t_new < T_min:
-                        done[py, px] = True
+                    t_new = t_old * (one - a)
+                    if t_new < t_min:
+                        T[py, px] = -t_old  # stopped; the sign keeps its final transmittance
                         n_left -= 1
                         continue
                     w = a * t_old
-                    C[py, px, 0] += w * r
-                    C[py, px, 1] += w * g
-                    C[py, px, 2] += w * b
+                    C[0, py, px] += w * r
+                    C[1, py, px] += w * g
+                    C[2, py, px] += w * b
                     D[py, px] += w * z
                     T[py, px] = t_new
             if n_left == 0:
                 break  # per-tile early termination: every pixel is saturated
-        out_rgb[ty0:ty0 + th, tx0:tx0 + tw] = C
-        out_depth[ty0:ty0 + th, tx0:tx0 + tw] = D
-        out_T[ty0:ty0 + th, tx0:tx0 + tw] = T
+        for py in range(th):
+            for px in range(tw):
+                out_rgb[ty0 + py, tx0 + px, 0] = C[0, py, px]
+                out_rgb[ty0 + py, tx0 + px, 1] = C[1, py, px]
+                out_rgb[ty0 + py, tx0 + px, 2] = C[2, py, px]
+                out_depth[ty0 + py, tx0 + px] = D[py, px]
+                out_T[ty0 + py, tx0 + px] = abs(T[py, px])
 
 
 def render(gmap: GaussianMap,
@@ -238,7 +277,7 @@ def render(gmap: GaussianMap,
              geo, col, box)
     vis = np.flatnonzero(box[:, 2] >= box[:, 0])
     # Front to back; a stable sort keeps index order among equal depths (the reference's rule).
-    order = vis[np.argsort(geo[vis, 2], kind="stable")].astype(np.int32)
+    order = _depth_order(vis, geo[:, 2])
     tile = config.tile_px
     n_tx, n_ty = -(-width // tile), -(-height // tile)
     offsets, ids = _bin(order, box, tile, n_tx, n_ty)

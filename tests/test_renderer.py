@@ -61,8 +61,10 @@ class TestParityWithReference:
         K = make_K(70.0, 70.0, 40.0, 30.0)
         a = render(gmap, np.eye(4), K, 80, 61)
         b = render(gmap, np.eye(4), K, 80, 61, config=RenderConfig(tile_px=tile))
-        np.testing.assert_allclose(a.rgb, b.rgb, atol=1e-6)
-        np.testing.assert_allclose(a.depth, b.depth, rtol=1e-6)
+        # exact up to float32 rounding: the rasteriser works with centres relative to the tile
+        # origin, which round differently per tile (~1e-7 relative, a few ulp after compositing)
+        np.testing.assert_allclose(a.rgb, b.rgb, atol=1e-5)
+        np.testing.assert_allclose(a.depth, b.depth, rtol=1e-5)
 
 
 def single_gaussian(mean, sigma, opacity, rgb):
