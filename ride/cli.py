@@ -133,6 +133,33 @@ def _cmd_reloc_eval(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reloc_compare(a: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from ride.bench import environment
+    from ride.matching import make_matcher
+    from ride.ply import read_ply
+    from ride.reloc.evaluate import config_variants, evaluate_matcher, format_compare
+    from ride.sequence import Sequence
+
+    seq, gmap = Sequence(a.seq), read_ply(a.map)
+    frames = list(range(0, len(seq), a.every))
+    variants = config_variants()
+    names = list(variants) if a.variants == "all" else a.variants.split(",")
+    matcher = make_matcher(a.matcher)
+    result = {"sequence": str(a.seq), "map": str(a.map), "matcher": a.matcher, "frames": frames,
+              "env": environment(), "configs": {}, "variants": {}}
+    for name in names:
+        result["configs"][name] = asdict(variants[name])
+        result["variants"][name] = evaluate_matcher(seq, gmap, matcher, frames=frames,
+                                                    config=variants[name], progress=not a.quiet)
+    print(format_compare(result))
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
 def _cmd_demo(a: argparse.Namespace) -> int:
     from ride.demo import run_demo
 
@@ -209,6 +236,16 @@ def build_parser() -> argparse.ArgumentParser:
     re_.add_argument("--quiet", action="store_true")
     re_.add_argument("--json")
     re_.set_defaults(fn=_cmd_reloc_eval)
+
+    rc = rl.add_parser("compare", help="compare localizer settings (PnP variants, thresholds, second pass)")
+    rc.add_argument("seq")
+    rc.add_argument("--map", required=True)
+    rc.add_argument("--matcher", default="xfeat_mnn")
+    rc.add_argument("--variants", default="all", help="comma list of names or 'all'")
+    rc.add_argument("--every", type=int, default=8)
+    rc.add_argument("--quiet", action="store_true")
+    rc.add_argument("--json")
+    rc.set_defaults(fn=_cmd_reloc_compare)
 
     d = sub.add_parser("demo", help="the main job on an embedded default (nothing to download)")
     d.add_argument("--out", default="out/demo")

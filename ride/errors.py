@@ -24,3 +24,8 @@ class MapFormatError(RideError, ValueError):
 
 class SequenceFormatError(RideError, ValueError):
     """An RGB-D sequence folder that does not follow the TUM layout."""
+
+
+class ModelUnavailableError(RideError):
+    """A configured model (matcher weights, prior, ONNX graph) or its runtime cannot be loaded.
+    Raised at start-up; RIDE never falls back to a different model quietly."""

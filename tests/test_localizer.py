@@ -1,6 +1,8 @@
 """relocalize() end to end on a small synthetic world with known poses, with the real SIFT
 matcher (no torch needed) and the real renderer."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -12,6 +14,9 @@ from ride.reloc.evaluate import perturb_pose
 from ride.synth import SynthConfig, build_scene, render_frame
 
 FRAMES = (0, 6, 12)
+# The default inlier threshold (4 px) was chosen at 640x480; these tests run at 320x240, so
+# they use the same threshold in scene terms: 2 px.
+HALF_RES = LocalizerConfig(pnp=PnPConfig(reproj_thresh_px=2.0))
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +32,7 @@ def sift():
     return make_matcher("sift")
 
 
-def run(world, sift, k, config=LocalizerConfig(), noise=(0.05, 2.0), image=None):
+def run(world, sift, k, config=HALF_RES, noise=(0.05, 2.0), image=None):
     scene, frames = world
     T_gt = invert_pose(scene.route.T_wc[k])
     T_coarse = perturb_pose(T_gt, *noise, np.random.default_rng(k))
@@ -85,17 +90,17 @@ class TestFailuresAreResults:
         self.check_failed(res, T_coarse, RelocStatus.TOO_FEW_MATCHES)
 
     def test_too_few_inliers(self, world, sift):
-        cfg = LocalizerConfig(pnp=PnPConfig(min_inliers=5000))
+        cfg = LocalizerConfig(pnp=PnPConfig(reproj_thresh_px=2.0, min_inliers=5000))
         res, _, T_coarse = run(world, sift, 0, config=cfg)
         self.check_failed(res, T_coarse, RelocStatus.TOO_FEW_INLIERS)
         assert "5000 needed" in res.message
 
     def test_implausible_jump(self, world, sift):
-        res, _, T_coarse = run(world, sift, 0, config=LocalizerConfig(max_jump_m=0.01))
+        res, _, T_coarse = run(world, sift, 0, config=replace(HALF_RES, max_jump_m=0.01))
         self.check_failed(res, T_coarse, RelocStatus.IMPLAUSIBLE_JUMP)
 
     def test_degenerate(self, world, sift):
-        res, _, T_coarse = run(world, sift, 0, config=LocalizerConfig(max_position_std_m=1e-7))
+        res, _, T_coarse = run(world, sift, 0, config=replace(HALF_RES, max_position_std_m=1e-7))
         self.check_failed(res, T_coarse, RelocStatus.DEGENERATE)
 
     def test_wrong_place(self, world, sift):

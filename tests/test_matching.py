@@ -97,7 +97,7 @@ class TestMakeMatcher:
 class TestMatcherConfig:
     def test_defaults_are_valid(self):
         c = MatcherConfig()
-        assert c.resize_max_px is None and c.refine_lk
+        assert c.resize_max_px == 480 and c.refine_lk
 
     @pytest.mark.parametrize("kw", [dict(max_keypoints=0), dict(resize_max_px=16), dict(sift_ratio=0.0),
                                     dict(orb_ratio=1.5), dict(xfeat_top_k=4), dict(xfeat_detection_threshold=1.0),

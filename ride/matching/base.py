@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from ride.errors import ConfigError, InvalidInputError
+from ride.validation import validate_rgb
 
 MIN_IMAGE_SIDE_PX = 32  # XFeat's backbone works on 32-px blocks; smaller images are rejected for all
 
@@ -61,7 +62,8 @@ class Matcher(Protocol):
 @dataclass(frozen=True, slots=True, kw_only=True)
 class MatcherConfig:
     max_keypoints: int = 2048              # per image, SIFT and ORB
-    resize_max_px: int | None = None       # detect with the longer image side at most this (px); None = full res
+    resize_max_px: int | None = 480        # detect with the longer image side at most this (px); None = full res.
+                                           # 480 vs full res on 640x480: same accuracy, 30% less time (docs/reloc.md)
     sift_ratio: float = 0.8                # Lowe ratio: keep if d1 / d2 < ratio (L2)
     orb_ratio: float = 0.8                 # Lowe ratio on Hamming distances
     mutual_check: bool = True              # SIFT / ORB: keep only mutual nearest neighbours
@@ -109,6 +111,9 @@ _REGISTRY: dict[str, tuple[str, str]] = {
     "orb": ("ride.matching.opencv", "OrbMatcher"),
 }
 MATCHER_NAMES: tuple[str, ...] = tuple(_REGISTRY)
+# Chosen by `ride reloc eval` on the synthetic route and icl_livingroom1 (docs/reloc.md):
+# the most accurate within the 150 ms front-end budget.
+DEFAULT_MATCHER = "xfeat_mnn"
 
 
 def make_matcher(name: str, config: MatcherConfig | None = None) -> Matcher:
@@ -124,10 +129,7 @@ def make_matcher(name: str, config: MatcherConfig | None = None) -> Matcher:
 def validate_pair(query: np.ndarray, render: np.ndarray, render_mask: np.ndarray | None) -> None:
     """Check the matcher inputs; raises InvalidInputError quoting shapes and dtypes."""
     for label, img in (("query", query), ("render", render)):
-        if not isinstance(img, np.ndarray):
-            raise InvalidInputError(f"{label} must be a numpy array, got {type(img).__name__}")
-        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-            raise InvalidInputError(f"{label} must be uint8 [H, W, 3] RGB, got {img.dtype} {img.shape}")
+        validate_rgb(img, label)
         if min(img.shape[:2]) < MIN_IMAGE_SIDE_PX:
             raise InvalidInputError(f"{label} must be at least {MIN_IMAGE_SIDE_PX} px on each side, got {img.shape}")
     if query.shape != render.shape:

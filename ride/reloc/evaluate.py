@@ -4,6 +4,7 @@ report pose error before/after, success rate, anchor count and accuracy, and sta
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 import numpy as np
 from tqdm import tqdm
@@ -80,6 +81,39 @@ def evaluate_matcher(seq: Sequence, gmap: GaussianMap, matcher, *, noise_t_m: fl
         "anchor_within_5pct": float(np.mean(rel < 0.05)) if rel.size else float("nan"),
         "ms": {k: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))} for k, v in ms.items()},
     }
+
+
+def config_variants() -> dict[str, LocalizerConfig]:
+    """The localizer settings compared by ``ride reloc compare`` (docs/reloc.md), each one change
+    from the default."""
+    base = LocalizerConfig()
+
+    def pnp(**kw) -> LocalizerConfig:
+        return replace(base, pnp=replace(base.pnp, **kw))
+    return {
+        "default": base,
+        "second_pass": LocalizerConfig(second_pass=True),
+        "epnp": pnp(method="epnp"),
+        "iterative": pnp(method="iterative"),
+        "usac_magsac": pnp(method="usac_magsac"),
+        "usac_accurate": pnp(method="usac_accurate"),
+        "refine_vvs": pnp(refine="vvs"),
+        "refine_none": pnp(refine="none"),
+        "thresh_1px": pnp(reproj_thresh_px=1.0),
+        "thresh_2px": pnp(reproj_thresh_px=2.0),
+        "thresh_4px": pnp(reproj_thresh_px=4.0),
+    }
+
+
+def format_compare(result: dict) -> str:
+    lines = [f"{'variant':<14} {'t med cm':>9} {'t p90 cm':>9} {'r med deg':>10} {'r p90 deg':>10} "
+             f"{'success':>8} {'anchors':>8} {'pnp ms':>7} {'total ms':>9}"]
+    for name, r in result["variants"].items():
+        f = r["refined"]
+        lines.append(f"{name:<14} {f['t_median_m'] * 100:>9.2f} {f['t_p90_m'] * 100:>9.2f} "
+                     f"{f['r_median_deg']:>10.3f} {f['r_p90_deg']:>10.3f} {r['success_rate'] * 100:>7.1f}% "
+                     f"{r['anchors_per_frame']:>8.1f} {r['ms']['pnp']['median']:>7.1f} {r['ms']['total']['median']:>9.1f}")
+    return "\n".join(lines)
 
 
 def format_table(result: dict) -> str:
