@@ -121,8 +121,10 @@ def _cmd_reloc_eval(a: argparse.Namespace) -> int:
     config = LocalizerConfig(pnp=PnPConfig(method=a.pnp_method, refine=a.pnp_refine),
                              second_pass=a.second_pass)
     result["config"] = asdict(config)
+    mcfg = MatcherConfig(resize_max_px=a.resize_max_px or None) if a.resize_max_px is not None else None
+    result["matcher_config"] = asdict(mcfg or MatcherConfig())
     for name in names:
-        matcher = make_matcher(name)
+        matcher = make_matcher(name, mcfg)
         result["matchers"][name] = evaluate_matcher(seq, gmap, matcher, noise_t_m=a.noise_t,
                                                     noise_r_deg=a.noise_r, seed=a.seed, frames=frames,
                                                     config=config, progress=not a.quiet)
@@ -229,6 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
     re_.add_argument("--seed", type=int, default=0)
     re_.add_argument("--every", type=int, default=1, help="use every K-th frame")
     re_.add_argument("--max-frames", type=int, default=0)
+    re_.add_argument("--resize-max-px", type=int, default=None,
+                     help="matcher detection size (longer side, px); 0 = full resolution; default: the matcher config's")
     re_.add_argument("--pnp-method", default=PNP_DEFAULTS.method, help="sqpnp | epnp | iterative | usac_magsac | usac_accurate")
     re_.add_argument("--pnp-refine", default=PNP_DEFAULTS.refine, help="lm | vvs | none")
     re_.add_argument("--second-pass", action=argparse.BooleanOptionalAction, default=LOC_DEFAULTS.second_pass,
