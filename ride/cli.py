@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+from ride.bench import write_json
 from ride.errors import RideError
 
 log = logging.getLogger("ride")
@@ -51,8 +52,7 @@ def _cmd_map_eval(a: argparse.Namespace) -> int:
     print(f"frames {res['frames_evaluated']}  abs_rel {res['abs_rel']:.4f}  "
           f"coverage {res['coverage']:.3f}  psnr {res['psnr']:.2f} dB")
     if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(res, indent=2) + "\n")
+        write_json(res, a.json)
     return 0
 
 
@@ -91,7 +91,7 @@ def _cmd_render(a: argparse.Namespace) -> int:
 
 
 def _cmd_bench_render(a: argparse.Namespace) -> int:
-    from ride.bench import bench_render, format_render_table, write_json
+    from ride.bench import bench_render, format_render_table
 
     cases = [(100_000, 320, 240), (300_000, 640, 480)] if not a.quick else [(20_000, 160, 120)]
     res = bench_render(cases, repeats=a.repeats)
@@ -102,14 +102,14 @@ def _cmd_bench_render(a: argparse.Namespace) -> int:
 
 
 def _cmd_reloc_eval(a: argparse.Namespace) -> int:
-    from ride.matching import MATCHER_NAMES, make_matcher
-    from ride.ply import read_ply
     from dataclasses import asdict
 
+    from ride.bench import environment
+    from ride.matching import MATCHER_NAMES, MatcherConfig, make_matcher
+    from ride.ply import read_ply
     from ride.reloc import LocalizerConfig, PnPConfig
     from ride.reloc.evaluate import evaluate_matcher, format_table
     from ride.sequence import Sequence
-    from ride.bench import environment
 
     seq, gmap = Sequence(a.seq), read_ply(a.map)
     names = list(MATCHER_NAMES) if a.matcher == "all" else a.matcher.split(",")
@@ -130,8 +130,7 @@ def _cmd_reloc_eval(a: argparse.Namespace) -> int:
                                                     config=config, progress=not a.quiet)
     print(format_table(result))
     if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(result, indent=2) + "\n")
+        write_json(result, a.json)
     return 0
 
 
@@ -157,8 +156,7 @@ def _cmd_reloc_compare(a: argparse.Namespace) -> int:
                                                     config=variants[name], progress=not a.quiet)
     print(format_compare(result))
     if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(result, indent=2) + "\n")
+        write_json(result, a.json)
     return 0
 
 

@@ -82,9 +82,7 @@ def evaluate_map(seq: Sequence, gmap: GaussianMap, *, frames: list[int] | None =
         raise ConfigError(f"alpha_min must be in [0, 1), got {alpha_min!r}")
     if frames is None:
         frames = held_out_frames(len(seq), DEFAULT_EVERY if every is None else every, step)
-    bad = [i for i in frames if not 0 <= int(i) < len(seq)]
-    if bad:
-        raise InvalidInputError(f"frames {bad[:5]} are outside the sequence's 0..{len(seq) - 1}")
+    frames = seq.check_frames(frames)
     K = seq.camera.K
     it = frames
     if progress:

@@ -280,10 +280,7 @@ def build_map(seq: Sequence, *, every: int = 10, config: MapBuildConfig = MapBui
 
     Frames without an associated depth image are skipped (logged). Raises InvalidInputError if
     no frame yields a single splat."""
-    idx = build_frames(every, len(seq)) if frames is None else [int(i) for i in frames]
-    bad = [i for i in idx if not 0 <= i < len(seq)]
-    if bad:
-        raise InvalidInputError(f"frames {bad[:5]} are outside the sequence's 0..{len(seq) - 1}")
+    idx = seq.check_frames(build_frames(every, len(seq)) if frames is None else frames)
     K = seq.camera.K
     it = idx
     if progress:

@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ride.errors import SequenceFormatError
+from ride.errors import InvalidInputError, SequenceFormatError
 from ride.geometry import invert_pose, make_K, make_pose, quat_to_rotmat, rotmat_to_quat
 
 DEFAULT_MAX_DT_S = 0.02  # association tolerance: TUM's own tools use 20 ms
@@ -132,6 +132,14 @@ class Sequence:
 
     def __getitem__(self, i: int) -> Frame:
         return self.frames[i]
+
+    def check_frames(self, frames) -> list[int]:
+        """Frame indices as ints; InvalidInputError naming the first few outside the sequence."""
+        idx = [int(i) for i in frames]
+        bad = [i for i in idx if not 0 <= i < len(self.frames)]
+        if bad:
+            raise InvalidInputError(f"frames {bad[:5]} are outside the sequence's 0..{len(self.frames) - 1}")
+        return idx
 
     def load_rgb(self, i: int) -> np.ndarray:
         """uint8 [H, W, 3] RGB."""

@@ -1,0 +1,63 @@
+"""The command line end to end on a tiny synthetic sequence: each subcommand runs and writes the
+JSON keys its issue specifies."""
+
+import json
+
+import pytest
+
+from ride.cli import main
+from ride.synth import generate_sequence
+
+
+@pytest.fixture(scope="module")
+def tiny_seq(tmp_path_factory):
+    out = tmp_path_factory.mktemp("seq") / "synth"
+    generate_sequence(0, out, n_frames=12, width=320, height=240, n_gaussians=120_000, progress=False)
+    return out
+
+
+def test_reloc_eval_json(tiny_seq, tmp_path, capsys):
+    path = tmp_path / "reloc.json"
+    rc = main(["reloc", "eval", str(tiny_seq), "--map", str(tiny_seq / "map.ply"), "--matcher", "sift,orb",
+               "--every", "3", "--resize-max-px", "0", "--quiet", "--json", str(path)])
+    assert rc == 0
+    r = json.loads(path.read_text())
+    assert set(r["matchers"]) == {"sift", "orb"} and r["frames"] == [0, 3, 6, 9]
+    assert r["matcher_config"]["resize_max_px"] is None
+    m = r["matchers"]["sift"]
+    for block in ("coarse", "refined"):
+        assert set(m[block]) == {"t_median_m", "t_p90_m", "r_median_deg", "r_p90_deg"}
+    assert m["coarse"]["t_median_m"] == pytest.approx(0.05) and m["coarse"]["r_median_deg"] == pytest.approx(2.0)
+    assert m["refined"]["t_median_m"] < 0.05
+    for key in ("success_rate", "anchors_per_frame", "anchor_rel_err_median", "anchor_within_5pct"):
+        assert isinstance(m[key], float)
+    assert set(m["ms"]) == {"render", "match", "pnp", "total"}
+    assert all(set(v) == {"median", "p95"} for v in m["ms"].values())
+    assert "sift" in capsys.readouterr().out
+
+
+def test_map_build_eval_info(tiny_seq, tmp_path, capsys):
+    ply = tmp_path / "built.ply"
+    assert main(["map", "build", str(tiny_seq), "--every", "4", "--out", str(ply), "--quiet"]) == 0
+    js = tmp_path / "eval.json"
+    assert main(["map", "eval", str(tiny_seq), "--map", str(ply), "--every", "4", "--step", "1",
+                 "--quiet", "--json", str(js)]) == 0
+    r = json.loads(js.read_text())
+    assert r["frames_evaluated"] == 9 and 0 < r["abs_rel"] < 0.2 and r["coverage"] > 0.5 and r["psnr"] > 10
+    assert main(["map", "info", str(ply)]) == 0
+    assert "Gaussians, SH degree 0" in capsys.readouterr().out
+
+
+def test_bench_render_quick(tmp_path):
+    js = tmp_path / "bench.json"
+    assert main(["bench", "render", "--quick", "--repeats", "3", "--json", str(js)]) == 0
+    r = json.loads(js.read_text())
+    assert {"gaussians", "width", "height", "median_ms", "p95_ms"} <= set(r["rows"][0])
+    assert r["reference"]["speedup"] > 1 and r["env"]["cpus"] >= 1
+
+
+def test_bad_map_is_a_clear_error(tiny_seq, tmp_path, capsys):
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nend_header\n")
+    assert main(["map", "info", str(bad)]) == 2
+    assert "bad.ply: missing vertex properties" in capsys.readouterr().err
