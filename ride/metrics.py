@@ -4,12 +4,20 @@ Every depth metric takes a boolean ``mask`` [H, W] of the pixels to score (for e
 ``valid_depth_mask(depth_gt) & (alpha > 0.5)``). A metric over an empty mask is undefined and
 returns NaN; callers that aggregate (``ride.map_eval``) leave such frames out rather than
 letting the NaN cross a module boundary.
+
+The paper's evaluation (Eq. 16–17): every method is scored on its own valid output ∩ the
+reference mask (``scored_mask``), with its coverage of the reference reported
+(``output_coverage``); ``frame_metrics`` bundles AbsRel, δ1 and coverage. ``heldout_error`` is
+the mean absolute log-depth error at withheld anchors and ``tge`` the temporal geometric error
+of Eq. 17. Sub-pixel reads use ``ride.calibration.anchors.sample_bilinear`` (pixel centres at
+integer (u, v); a sample is valid only if every tap of positive weight is valid).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from ride.calibration.anchors import sample_bilinear
 from ride.errors import InvalidInputError
 
 EVAL_MIN_DEPTH_M = 0.3   # ARCHITECTURE.md §3: valid range for evaluation 0.3-20 m
@@ -113,3 +121,124 @@ def pooled_mean(values: list[float], weights: list[float]) -> float:
     if not ok.any():
         return float("nan")
     return float(np.sum(v[ok] * w[ok]) / np.sum(w[ok]))
+
+
+def scored_mask(method_valid: np.ndarray,    # [H, W] bool, the method's own valid output
+                reference_depth: np.ndarray,  # [H, W] m, reference D*, 0 = invalid
+                ) -> np.ndarray:
+    """Ω_t: the method's valid output ∩ valid_depth_mask(reference) (0.3–20 m). Returns bool [H, W]."""
+    method_valid = np.asarray(method_valid, dtype=bool)
+    _check_same_shape(method_valid, np.asarray(reference_depth), "method_valid and reference_depth")
+    return method_valid & valid_depth_mask(reference_depth)
+
+
+def output_coverage(method_valid: np.ndarray,    # [H, W] bool
+                    reference_depth: np.ndarray,  # [H, W] m
+                    ) -> float:
+    """|scored_mask| / |valid reference pixels|, in [0, 1]; NaN if the reference has none."""
+    ref_valid = valid_depth_mask(reference_depth)
+    n = int(ref_valid.sum())
+    if n == 0:
+        return float("nan")
+    return float(np.count_nonzero(scored_mask(method_valid, reference_depth)) / n)
+
+
+def frame_metrics(depth: np.ndarray,            # [H, W] m, method output
+                  valid: np.ndarray,            # [H, W] bool, method's valid output
+                  reference_depth: np.ndarray,  # [H, W] m, reference D*
+                  ) -> dict[str, float | int]:
+    """Eq. 16 on Ω_t = scored_mask(valid, reference): {"abs_rel", "delta1", "coverage",
+    "n_scored"}. abs_rel and delta1 are NaN when nothing is scored (coverage 0 or NaN);
+    ``n_scored`` is the weight for ``pooled_mean``."""
+    m = scored_mask(valid, reference_depth)
+    return {
+        "abs_rel": abs_rel(depth, reference_depth, m),
+        "delta1": delta1(depth, reference_depth, m),
+        "coverage": output_coverage(valid, reference_depth),
+        "n_scored": int(m.sum()),
+    }
+
+
+def heldout_error(depth: np.ndarray,  # [H, W] m, method output
+                  valid: np.ndarray,  # [H, W] bool, method's valid output
+                  uv: np.ndarray,     # [M, 2] px, withheld clean anchors (pixel-centre convention)
+                  z: np.ndarray,      # [M] m, their metric depths
+                  ) -> float:
+    """Held-out error: mean |log D(u_i) − log z_i| over withheld anchors, D read bilinearly.
+
+    An anchor counts only where the read is valid (every positive-weight tap inside the image
+    and in the method's valid output, D > 0) and z_i is finite and positive. NaN if none counts.
+    """
+    depth = np.asarray(depth)
+    valid = np.asarray(valid, dtype=bool)
+    _check_same_shape(depth, valid, "depth and valid")
+    uv = np.asarray(uv, dtype=np.float64)
+    z = np.asarray(z, dtype=np.float64)
+    if uv.ndim != 2 or uv.shape[1] != 2 or z.shape != (uv.shape[0],):
+        raise InvalidInputError(f"uv must be [M, 2] and z [M], got {uv.shape} and {z.shape}")
+    d, ok = sample_bilinear(depth, uv, valid & np.isfinite(depth) & (depth > 0))
+    ok &= np.isfinite(z) & (z > 0) & (d > 0)
+    if not ok.any():
+        return float("nan")
+    return float(np.mean(np.abs(np.log(d[ok]) - np.log(z[ok]))))
+
+
+def _warp_prev(depth_prev: np.ndarray, valid_prev: np.ndarray,
+               backward_flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """B(D_{t−1}, u + b_t(u)) for every pixel u of frame t: (values [H, W] float64, ok [H, W])."""
+    H, W = depth_prev.shape
+    jj, ii = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    uv = np.stack([jj + backward_flow[..., 0], ii + backward_flow[..., 1]], axis=-1).reshape(-1, 2)
+    vals, ok = sample_bilinear(depth_prev, uv, valid_prev)
+    return vals.reshape(H, W), ok.reshape(H, W)
+
+
+def tge(depth_t: np.ndarray,        # [H, W] m, method output D_t
+        depth_prev: np.ndarray,     # [H, W] m, method output D_{t−1}
+        valid_t: np.ndarray,        # [H, W] bool, method's valid output at t
+        valid_prev: np.ndarray,     # [H, W] bool, method's valid output at t−1
+        ref_t: np.ndarray,          # [H, W] m, reference D*_t
+        ref_prev: np.ndarray,       # [H, W] m, reference D*_{t−1}
+        backward_flow: np.ndarray,  # [H, W, 2] px, b_t: u in frame t sits at u + b_t(u) in t−1
+        in_bounds: np.ndarray,      # [H, W] bool, m_b: u + b_t(u) inside frame t−1
+        common_mask: np.ndarray | None = None,  # [H, W] bool, the common temporal validity mask
+        ) -> float | None:
+    """Temporal geometric error of Eq. 17 for the pair (t−1, t).
+
+    Δ_t(D, u) = log D_t(u) − log B(D_{t−1}, u + b_t(u)), the same for the reference D*, and
+    TGE_t = mean |Δ_t(D, u) − Δ_t(D*, u)| over Ω_temp: reference valid (0.3–20 m) at u in frame t
+    and at u + b_t(u) in frame t−1 (a bilinear read is valid only if every positive-weight tap
+    is), ``in_bounds``, the method's own valid output in both frames (read the same way), and
+    ``common_mask``. Returns None if Ω_temp is empty.
+    """
+    arrays = {"depth_t": depth_t, "depth_prev": depth_prev, "valid_t": valid_t, "valid_prev": valid_prev,
+              "ref_t": ref_t, "ref_prev": ref_prev, "in_bounds": in_bounds}
+    if common_mask is not None:
+        arrays["common_mask"] = common_mask
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    shape = arrays["depth_t"].shape
+    if len(shape) != 2:
+        raise InvalidInputError(f"depth_t must be [H, W], got shape {shape}")
+    for k, v in arrays.items():
+        if v.shape != shape:
+            raise InvalidInputError(f"{k} must be {shape}, got {v.shape}")
+    flow = np.asarray(backward_flow, dtype=np.float64)
+    if flow.shape != shape + (2,):
+        raise InvalidInputError(f"backward_flow must be {shape + (2,)}, got {flow.shape}")
+
+    def positive(d: np.ndarray) -> np.ndarray:
+        return np.isfinite(d) & (d > 0)
+
+    dt, dp = arrays["depth_t"].astype(np.float64), arrays["depth_prev"].astype(np.float64)
+    rt, rp = arrays["ref_t"].astype(np.float64), arrays["ref_prev"].astype(np.float64)
+    d_warp, d_ok = _warp_prev(dp, arrays["valid_prev"].astype(bool) & positive(dp), flow)
+    r_warp, r_ok = _warp_prev(rp, valid_depth_mask(rp), flow)
+    omega = (valid_depth_mask(rt) & r_ok & arrays["in_bounds"].astype(bool)
+             & arrays["valid_t"].astype(bool) & positive(dt) & d_ok & np.isfinite(flow).all(axis=-1))
+    if common_mask is not None:
+        omega &= arrays["common_mask"].astype(bool)
+    if not omega.any():
+        return None
+    delta_d = np.log(dt[omega]) - np.log(d_warp[omega])
+    delta_ref = np.log(rt[omega]) - np.log(r_warp[omega])
+    return float(np.mean(np.abs(delta_d - delta_ref)))
