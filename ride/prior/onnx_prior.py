@@ -1,0 +1,417 @@
+"""A learned relative-depth prior served by onnxruntime: ``onnx:PATH``.
+
+The model file says nothing about its preprocessing, so every model travels with a sidecar
+JSON (schema in docs/prior.md). The sidecar of ``model.onnx`` is looked up, first hit wins:
+
+1. the ``sidecar=`` option of ``make_prior`` (an explicit path);
+2. ``model.onnx.json`` beside the model (the model's file name + ``.json``);
+3. a sidecar packaged with RIDE, ``ride/prior/sidecars/model.onnx.json`` (same rule), for the
+   models this project was developed with; a packaged sidecar carries the model's sha256 and
+   refuses any other file of that name.
+
+The session is created once per backend with explicitly chosen providers; a requested provider
+that onnxruntime does not deliver is an error, never a quiet fallback to CPU.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ride.errors import ConfigError, InvalidInputError, ModelUnavailableError
+from ride.prior.base import FrameContext, PriorOutput, PriorState, check_options, make_output
+from ride.validation import validate_rgb
+
+log = logging.getLogger(__name__)
+
+SIDECAR_DIR = Path(__file__).resolve().parent / "sidecars"
+SIDECAR_FORMAT_VERSION = 1
+LAYOUTS = ("nchw", "nhwc")
+OUTPUTS = ("depth", "inverse_depth", "disparity")
+STATE_DTYPES = ("float32", "float16", "int64", "int32")
+_REQUIRED = ("format_version", "input_name", "output_name", "input_size", "layout", "mean", "std", "output")
+_OPTIONAL = ("multiple_of", "long_side", "batch_dims", "state_inputs", "state_outputs", "sha256",
+             "description", "provenance")
+_STATE_KEYS = ("name", "shape", "dtype")
+_VALID_WEIGHT_MIN = 0.5  # upsampling: a pixel is valid where ≥ half its bilinear weight is valid
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OnnxPriorConfig:
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)  # onnxruntime providers, in order
+    intra_op_threads: int = 0                                # 0 = onnxruntime's default
+
+    def __post_init__(self) -> None:
+        if isinstance(self.providers, str) or not self.providers or \
+                not all(isinstance(p, str) and p for p in self.providers):
+            raise ConfigError(f"prior.providers must be a non-empty sequence of provider names, got {self.providers!r}")
+        if not isinstance(self.intra_op_threads, int) or self.intra_op_threads < 0:
+            raise ConfigError(f"prior.intra_op_threads must be an int ≥ 0, got {self.intra_op_threads!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class StateSpec:
+    """One recurrent tensor: fed as ``input``, read back from ``output``; zeros at route start."""
+
+    input: str
+    output: str
+    shape: tuple[int, ...]
+    dtype: str = "float32"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Sidecar:
+    """A model's preprocessing and I/O contract (parsed from its sidecar JSON)."""
+
+    input_name: str
+    output_name: str
+    input_size: tuple[int, int] | None   # (h, w) px fixed, or None = dynamic
+    multiple_of: int = 1                 # dynamic: both sides rounded to a multiple of this
+    long_side: int | None = None         # dynamic: longer side resized to about this (None = keep)
+    layout: str = "nchw"
+    mean: tuple[float, float, float] = (0.0, 0.0, 0.0)  # on RGB in [0, 1]
+    std: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    output: str = "inverse_depth"
+    batch_dims: int = 1                  # leading singleton dims before C,H,W (2 for [1, T=1, 3, h, w])
+    state: tuple[StateSpec, ...] = ()
+    sha256: str | None = None
+    source: str = ""                     # where the sidecar was read from
+    description: str = field(default="", compare=False)
+
+    def net_size(self, H: int, W: int) -> tuple[int, int]:
+        """(h, w) of the network input for an H × W image."""
+        if self.input_size is not None:
+            return self.input_size
+        s = 1.0 if self.long_side is None else self.long_side / max(H, W)
+        m = self.multiple_of
+        return max(m, int(round(H * s / m)) * m), max(m, int(round(W * s / m)) * m)
+
+
+def _fail(source: str, msg: str) -> ConfigError:
+    return ConfigError(f"sidecar {source}: {msg}")
+
+
+def _unknown(source: str, key: str, known: tuple[str, ...], where: str = "") -> ConfigError:
+    hint = difflib.get_close_matches(key, known, n=1)
+    return _fail(source, f"unknown key {key!r}{where}" + (f"; did you mean {hint[0]!r}?" if hint else "")
+                 + f" (known: {', '.join(known)})")
+
+
+def _choice(source: str, key: str, value: Any, allowed: tuple[str, ...]) -> str:
+    if value not in allowed:
+        hint = difflib.get_close_matches(str(value), allowed, n=1)
+        raise _fail(source, f"{key!r} must be one of {', '.join(map(repr, allowed))}, got {value!r}"
+                    + (f"; did you mean {hint[0]!r}?" if hint else ""))
+    return value
+
+
+def _pos_int(source: str, key: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise _fail(source, f"{key!r} must be an integer ≥ 1, got {value!r}")
+    return value
+
+
+def _triple(source: str, key: str, value: Any, positive: bool) -> tuple[float, float, float]:
+    ok = isinstance(value, list) and len(value) == 3 and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in value)
+    if not ok or (positive and min(value) <= 0):
+        raise _fail(source, f"{key!r} must be 3 finite numbers (R, G, B){' > 0' if positive else ''}, got {value!r}")
+    return tuple(float(x) for x in value)
+
+
+def _name(source: str, key: str, value: Any) -> str:
+    if not isinstance(value, str) or not value:
+        raise _fail(source, f"{key!r} must be a non-empty string, got {value!r}")
+    return value
+
+
+def parse_sidecar(d: Any, source: str = "<dict>") -> Sidecar:
+    """Validate a sidecar mapping strictly: unknown keys (did-you-mean), missing required keys
+    and bad values raise ConfigError naming the key and ``source``."""
+    if not isinstance(d, dict):
+        raise _fail(source, f"expected a JSON object, got {type(d).__name__}")
+    for key in d:
+        if key not in _REQUIRED + _OPTIONAL:
+            raise _unknown(source, key, _REQUIRED + _OPTIONAL)
+    missing = [k for k in _REQUIRED if k not in d]
+    if missing:
+        raise _fail(source, f"missing required key(s) {', '.join(map(repr, missing))}")
+    if d["format_version"] != SIDECAR_FORMAT_VERSION:
+        raise _fail(source, f"'format_version' must be {SIDECAR_FORMAT_VERSION}, got {d['format_version']!r}")
+    size = d["input_size"]
+    if size == "dynamic":
+        input_size = None
+        if "multiple_of" not in d:
+            raise _fail(source, "'input_size' \"dynamic\" needs 'multiple_of'")
+    elif isinstance(size, list) and len(size) == 2:
+        input_size = (_pos_int(source, "input_size", size[0]), _pos_int(source, "input_size", size[1]))
+        for k in ("multiple_of", "long_side"):
+            if k in d:
+                raise _fail(source, f"{k!r} applies only to 'input_size' \"dynamic\"")
+    else:
+        raise _fail(source, f"'input_size' must be [h, w] or \"dynamic\", got {size!r}")
+    states = _parse_state(d, source)
+    sha = d.get("sha256")
+    if sha is not None and not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+        raise _fail(source, f"'sha256' must be 64 lowercase hex digits, got {sha!r}")
+    for k in ("description", "provenance"):
+        if k in d and not isinstance(d[k], str):
+            raise _fail(source, f"{k!r} must be a string")
+    return Sidecar(
+        input_name=_name(source, "input_name", d["input_name"]),
+        output_name=_name(source, "output_name", d["output_name"]),
+        input_size=input_size,
+        multiple_of=_pos_int(source, "multiple_of", d.get("multiple_of", 1)),
+        long_side=None if d.get("long_side") is None else _pos_int(source, "long_side", d["long_side"]),
+        layout=_choice(source, "layout", d["layout"], LAYOUTS),
+        mean=_triple(source, "mean", d["mean"], positive=False),
+        std=_triple(source, "std", d["std"], positive=True),
+        output=_choice(source, "output", d["output"], OUTPUTS),
+        batch_dims=_pos_int(source, "batch_dims", d.get("batch_dims", 1)),
+        state=states, sha256=sha, source=source, description=d.get("description", ""))
+
+
+def _parse_state(d: dict, source: str) -> tuple[StateSpec, ...]:
+    ins, outs = d.get("state_inputs", []), d.get("state_outputs", [])
+    if not isinstance(ins, list) or not isinstance(outs, list):
+        raise _fail(source, "'state_inputs' and 'state_outputs' must be lists")
+    if len(ins) != len(outs):
+        raise _fail(source, f"'state_inputs' ({len(ins)}) and 'state_outputs' ({len(outs)}) must pair up one to one")
+    specs = []
+    for i, (si, so) in enumerate(zip(ins, outs)):
+        where = f"state_inputs[{i}]"
+        if not isinstance(si, dict):
+            raise _fail(source, f"{where} must be an object with 'name' and 'shape'")
+        for key in si:
+            if key not in _STATE_KEYS:
+                raise _unknown(source, key, _STATE_KEYS, f" in {where}")
+        if "name" not in si or "shape" not in si:
+            raise _fail(source, f"{where} needs 'name' and 'shape'")
+        shape = si["shape"]
+        if not isinstance(shape, list) or not shape:
+            raise _fail(source, f"{where}.shape must be a non-empty list of integers ≥ 1, got {shape!r}")
+        specs.append(StateSpec(_name(source, f"{where}.name", si["name"]),
+                               _name(source, f"state_outputs[{i}]", so),
+                               tuple(_pos_int(source, f"{where}.shape", s) for s in shape),
+                               _choice(source, f"{where}.dtype", si.get("dtype", "float32"), STATE_DTYPES)))
+    names = [s.input for s in specs]
+    if len(set(names)) != len(names):
+        raise _fail(source, f"duplicate state input names {names}")
+    return tuple(specs)
+
+
+def load_sidecar(path: str | Path) -> Sidecar:
+    """Read and validate a sidecar JSON file."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except OSError as e:
+        raise ConfigError(f"sidecar {path}: cannot be read ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"sidecar {path}: not valid JSON ({e})") from None
+    return parse_sidecar(d, str(path))
+
+
+def find_sidecar(model_path: Path) -> Path:
+    """The sidecar of ``model_path`` by the lookup order in the module docstring (2, then 3)."""
+    candidates = [model_path.with_name(model_path.name + ".json"), SIDECAR_DIR / (model_path.name + ".json")]
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise ConfigError(f"no sidecar JSON for {model_path}; looked at {', '.join(map(str, candidates))} "
+                      "(see docs/prior.md for the schema)")
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def upsample_bilinear(x: np.ndarray,      # [h, w] float
+                      valid: np.ndarray,  # [h, w] bool
+                      H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear resize to [H, W] with the pixel-centre convention (u' = s(u + 0.5) − 0.5, what
+    cv2.INTER_LINEAR does), normalised by the valid weight so invalid pixels do not bleed in.
+    Returns (float32 [H, W] with 0 where invalid, bool [H, W] valid)."""
+    x = np.where(valid, x, 0.0).astype(np.float32)
+    if x.shape == (H, W):
+        return x, valid.copy()
+    num = cv2.resize(x, (W, H), interpolation=cv2.INTER_LINEAR)
+    if valid.all():
+        return num, np.ones((H, W), bool)
+    den = cv2.resize(valid.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
+    ok = den >= _VALID_WEIGHT_MIN
+    return np.where(ok, num / np.maximum(den, 1e-6), 0.0).astype(np.float32), ok
+
+
+class OnnxPrior:
+    """A relative-depth network in ONNX; stateful when its sidecar declares state tensors."""
+
+    kind = "learned"
+
+    def __init__(self, model_path: str | Path, *, sidecar: str | Path | None = None,
+                 config: OnnxPriorConfig | None = None):
+        self.config = config or OnnxPriorConfig()
+        self.model_path = Path(model_path)
+        if not self.model_path.is_file():
+            raise ModelUnavailableError(f"prior model {self.model_path} does not exist")
+        side_path = Path(sidecar) if sidecar is not None else find_sidecar(self.model_path)
+        self.sidecar = load_sidecar(side_path)
+        if self.sidecar.sha256 is not None and _sha256(self.model_path) != self.sidecar.sha256:
+            raise ConfigError(f"sidecar {side_path} is for a different model (sha256 {self.sidecar.sha256[:12]}…), "
+                              f"not {self.model_path}")
+        self.name = f"onnx:{self.model_path.stem}"
+        self._session = self._open_session()
+        self._check_io()
+        self._mean = np.asarray(self.sidecar.mean, np.float32)
+        self._inv_std = 1.0 / np.asarray(self.sidecar.std, np.float32)
+        self._fetch = [self.sidecar.output_name] + [s.output for s in self.sidecar.state]
+        log.info("prior %s: %s via %s, sidecar %s", self.name, self.model_path,
+                 self._session.get_providers(), side_path)
+
+    def _open_session(self):
+        try:
+            import onnxruntime as ort
+        except ImportError as e:
+            raise ModelUnavailableError(f"onnxruntime is not installed ({e}); it serves the {self.model_path} prior") from None
+        available = ort.get_available_providers()
+        missing = [p for p in self.config.providers if p not in available]
+        if missing:
+            raise ModelUnavailableError(f"onnxruntime provider(s) {missing} unavailable for {self.model_path} "
+                                        f"(available: {available})")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = self.config.intra_op_threads
+        try:
+            sess = ort.InferenceSession(str(self.model_path), sess_options=opts, providers=list(self.config.providers))
+        except Exception as e:  # onnxruntime raises its own pybind exception types
+            raise ModelUnavailableError(f"prior model {self.model_path} cannot be loaded by onnxruntime: {e}") from None
+        got = sess.get_providers()
+        lost = [p for p in self.config.providers if p not in got]
+        if lost:
+            raise ModelUnavailableError(f"onnxruntime did not enable {lost} for {self.model_path} (got {got}); "
+                                        "refusing to fall back")
+        return sess
+
+    def _check_io(self) -> None:
+        sc = self.sidecar
+        ins = {i.name: i for i in self._session.get_inputs()}
+        outs = {o.name for o in self._session.get_outputs()}
+        declared_in = [sc.input_name] + [s.input for s in sc.state]
+        for name in declared_in:
+            if name not in ins:
+                raise ConfigError(f"sidecar {sc.source}: model {self.model_path} has no input {name!r} "
+                                  f"(inputs: {sorted(ins)})")
+        extra = sorted(set(ins) - set(declared_in))
+        if extra:
+            raise ConfigError(f"sidecar {sc.source}: model inputs {extra} are not declared "
+                              "(as input_name or state_inputs)")
+        for name in [sc.output_name] + [s.output for s in sc.state]:
+            if name not in outs:
+                raise ConfigError(f"sidecar {sc.source}: model {self.model_path} has no output {name!r} "
+                                  f"(outputs: {sorted(outs)})")
+        for s in sc.state:
+            shape = ins[s.input].shape
+            # dims the model leaves symbolic (str/None) match anything; fixed ones must agree
+            if len(shape) != len(s.shape) or any(isinstance(a, int) and a != b for a, b in zip(shape, s.shape)):
+                raise ConfigError(f"sidecar {sc.source}: state {s.input!r} declared {list(s.shape)}, model has {shape}")
+
+    @property
+    def stateful(self) -> bool:
+        return bool(self.sidecar.state)
+
+    def init_state(self) -> PriorState | None:
+        """Zeros of the declared state shapes (None for a stateless model)."""
+        if not self.stateful:
+            return None
+        return PriorState({s.input: np.zeros(s.shape, s.dtype) for s in self.sidecar.state})
+
+    def preprocess(self, image: np.ndarray) -> np.ndarray:
+        """uint8 [H, W, 3] → the network input tensor (float32, sidecar layout and size)."""
+        sc = self.sidecar
+        h, w = sc.net_size(*image.shape[:2])
+        x = image.astype(np.float32) * np.float32(1.0 / 255.0)
+        if (h, w) != image.shape[:2]:
+            x = cv2.resize(x, (w, h), interpolation=cv2.INTER_LINEAR)
+        x = (x - self._mean) * self._inv_std
+        if sc.layout == "nchw":
+            x = x.transpose(2, 0, 1)
+        return np.ascontiguousarray(x.reshape((1,) * sc.batch_dims + x.shape), dtype=np.float32)
+
+    def _check_state(self, state: PriorState | None) -> None:
+        if not self.stateful:
+            if state is not None:
+                raise InvalidInputError(f"prior {self.name} is stateless; pass state=None")
+            return
+        if not isinstance(state, PriorState):
+            raise InvalidInputError(f"prior {self.name} is stateful; pass the state from init_state() "
+                                    f"or the previous run(), got {type(state).__name__}")
+        extra = sorted(set(state.tensors) - {s.input for s in self.sidecar.state})
+        if extra:
+            raise InvalidInputError(f"prior state has tensors {extra} that {self.name} does not declare")
+        for s in self.sidecar.state:
+            a = state.tensors.get(s.input)
+            if a is None or a.shape != s.shape or a.dtype != np.dtype(s.dtype):
+                raise InvalidInputError(f"prior state {s.input!r} must be {s.dtype} {list(s.shape)}, got "
+                                        f"{None if a is None else (str(a.dtype), list(a.shape))}")
+
+    def run(self, image: np.ndarray, state: PriorState | None = None, *,
+            frame_ctx: FrameContext | None = None) -> tuple[PriorOutput, PriorState | None]:
+        """image uint8 [H, W, 3] → (PriorOutput at [H, W], next state). frame_ctx is unused."""
+        image = validate_rgb(image)
+        self._check_state(state)
+        H, W = image.shape[:2]
+        feeds = {self.sidecar.input_name: self.preprocess(image)}
+        if state is not None:
+            feeds.update(state.tensors)
+        outs = self._session.run(self._fetch, feeds)
+        net = np.asarray(outs[0])
+        squeezed = np.squeeze(net)
+        if squeezed.ndim != 2:
+            raise ConfigError(f"sidecar {self.sidecar.source}: output {self.sidecar.output_name!r} has shape "
+                              f"{list(net.shape)}, expected one [h, w] map")
+        r = squeezed.astype(np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            good = np.isfinite(r) & (r > 0)
+            # "depth" → relative inverse depth 1/d; d ≤ 0 or non-finite is invalid (0).
+            inv = np.where(good, 1.0 / r, 0.0) if self.sidecar.output == "depth" else np.where(good, r, 0.0)
+        raw, _ = upsample_bilinear(inv, good, H, W)
+        new_state = None
+        if self.stateful:
+            new_state = PriorState({})
+            for s, a in zip(self.sidecar.state, outs[1:]):
+                a = np.asarray(a)
+                if a.shape != s.shape:
+                    raise ConfigError(f"sidecar {self.sidecar.source}: state output {s.output!r} has shape "
+                                      f"{list(a.shape)}, declared {list(s.shape)}")
+                new_state.tensors[s.input] = a.astype(s.dtype, copy=False)
+        return make_output(raw), new_state
+
+
+def from_spec(arg: str | None, **ctx: Any) -> OnnxPrior:
+    """``onnx:PATH`` with options ``providers``, ``intra_op_threads``, ``sidecar`` or ``config``."""
+    check_options("onnx", ctx, ("providers", "intra_op_threads", "sidecar", "config"))
+    if not arg:
+        raise ConfigError("the onnx prior needs a model path: 'onnx:PATH'")
+    config = ctx.get("config")
+    if config is not None and ("providers" in ctx or "intra_op_threads" in ctx):
+        raise ConfigError("pass either config= or providers=/intra_op_threads=, not both")
+    if config is None:
+        kw = {}
+        if "providers" in ctx:
+            p = ctx["providers"]
+            kw["providers"] = (p,) if isinstance(p, str) else tuple(p)
+        if "intra_op_threads" in ctx:
+            kw["intra_op_threads"] = ctx["intra_op_threads"]
+        config = OnnxPriorConfig(**kw)
+    return OnnxPrior(Path(arg).expanduser(), sidecar=ctx.get("sidecar"), config=config)
