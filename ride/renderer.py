@@ -163,26 +163,43 @@ def _depth_order(vis, depth):
     return idx
 
 
-@nb.njit(cache=True)
+_BIN_CHUNKS = 8  # binning runs over this many slices of the depth order in parallel
+
+
+@nb.njit(cache=True, parallel=True)
 def _bin(order, box, tile, n_tx, n_ty):
-    """Tile lists from depth-ordered visible Gaussians. Returns (offsets [n_tiles+1], ids)."""
+    """Tile lists from depth-ordered visible Gaussians. Returns (offsets [n_tiles+1], ids).
+
+    The order is cut into slices binned in parallel; within a tile, slice c's entries are placed
+    before slice c+1's, so every list stays in depth order."""
+    n = order.shape[0]
     n_tiles = n_tx * n_ty
-    counts = np.zeros(n_tiles + 1, np.int64)
-    for k in range(order.shape[0]):
-        i = order[k]
-        for ty in range(box[i, 1] // tile, box[i, 3] // tile + 1):
-            for tx in range(box[i, 0] // tile, box[i, 2] // tile + 1):
-                counts[ty * n_tx + tx + 1] += 1
-    offsets = np.cumsum(counts)
-    ids = np.empty(offsets[-1], np.int32)
-    fill = offsets[:-1].copy()
-    for k in range(order.shape[0]):
-        i = order[k]
-        for ty in range(box[i, 1] // tile, box[i, 3] // tile + 1):
-            for tx in range(box[i, 0] // tile, box[i, 2] // tile + 1):
-                j = ty * n_tx + tx
-                ids[fill[j]] = i
-                fill[j] += 1
+    step = (n + _BIN_CHUNKS - 1) // _BIN_CHUNKS
+    counts = np.zeros((_BIN_CHUNKS, n_tiles), np.int64)
+    for c in nb.prange(_BIN_CHUNKS):
+        for k in range(c * step, min(n, (c + 1) * step)):
+            i = order[k]
+            for ty in range(box[i, 1] // tile, box[i, 3] // tile + 1):
+                for tx in range(box[i, 0] // tile, box[i, 2] // tile + 1):
+                    counts[c, ty * n_tx + tx] += 1
+    offsets = np.empty(n_tiles + 1, np.int64)
+    fill = np.empty((_BIN_CHUNKS, n_tiles), np.int64)
+    acc = 0
+    for j in range(n_tiles):
+        offsets[j] = acc
+        for c in range(_BIN_CHUNKS):
+            fill[c, j] = acc
+            acc += counts[c, j]
+    offsets[n_tiles] = acc
+    ids = np.empty(acc, np.int32)
+    for c in nb.prange(_BIN_CHUNKS):
+        for k in range(c * step, min(n, (c + 1) * step)):
+            i = order[k]
+            for ty in range(box[i, 1] // tile, box[i, 3] // tile + 1):
+                for tx in range(box[i, 0] // tile, box[i, 2] // tile + 1):
+                    j = ty * n_tx + tx
+                    ids[fill[c, j]] = i
+                    fill[c, j] += 1
     return offsets, ids
 
 
