@@ -1,0 +1,439 @@
+"""models/: the calibrator's torch modules, each against its rules, its numpy twin in ``ride``,
+and the causal step with explicit state."""
+
+import numpy as np
+import pytest
+import torch
+
+# ``models`` is a top-level folder of the repository (pyproject's pytest ``pythonpath``), not
+# part of the serving wheel. tests/models has no __init__.py on purpose: with one, pytest would
+# import this file as ``models.test_modules`` and shadow the real package.
+from models import CalibratorConfig, CalibratorInputs, FlowInputs, RideCalibrator, init_state
+from models.reliability import AnchorReliability, anchor_residuals, masked_median
+from models.scale_memory import (DRIFT_BOUND, N_SUPPORT, GlobalScaleMemory, cauchy_weights,
+                                 robust_scale_obs)
+from models.spatial import SPATIAL_BOUND, SpatialDecoder, anchor_prompts, rasterise
+from models.temporal import TEMPORAL_BOUND, TemporalModule, align_history, warp
+from ride.calibration import anchor_residuals as np_anchor_residuals
+from ride.calibration import robust_scale
+from ride.errors import ConfigError, InvalidInputError
+from ride.flow import FlowResult
+from ride.flow import align_history as np_align_history
+from ride.flow import warp_reference
+
+H, W = 64, 96   # small frames keep the suite fast; the step needs multiples of 16
+
+
+@pytest.fixture(autouse=True)
+def _two_threads():
+    n = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(n)
+
+
+def _frame(seed: int, B: int = 2, M: int = 40, alpha: float = 0.7, noise: float = 0.01, flow: bool = False,
+           n_pad: int = 0) -> CalibratorInputs:
+    """A smooth prior and anchors with z = p · exp(alpha + noise); the last n_pad slots are padding."""
+    g = torch.Generator().manual_seed(seed)
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    prior = (1.5 + torch.sin(u / 17.0 + seed) * 0.5 + v / H).expand(B, 1, H, W).clone()
+    floor = torch.zeros(B, 1, H, W, dtype=torch.bool)
+    floor[:, :, :4, :8] = True
+    uv = torch.rand(B, M, 2, generator=g) * torch.tensor([W - 1.0, H - 1.0])
+    x = CalibratorInputs(image=torch.rand(B, 3, H, W, generator=g), prior=prior, floor_mask=floor, uv=uv,
+                         z=torch.ones(B, M), pad=torch.zeros(B, M, dtype=torch.bool))
+    p, _, _ = anchor_residuals(prior, floor, uv, x.z, x.pad)[:3]
+    x.z = p.clamp_min(1e-3) * torch.exp(alpha + noise * torch.randn(B, M, generator=g))
+    if n_pad:
+        x.pad[:, M - n_pad:] = True
+    if flow:
+        x.flow = FlowInputs(backward=torch.randn(B, 2, H, W, generator=g),
+                            confidence=torch.rand(B, 1, H, W, generator=g),
+                            in_bounds=torch.ones(B, 1, H, W, dtype=torch.bool))
+    return x
+
+
+@pytest.fixture(scope="module")
+def model() -> RideCalibrator:
+    torch.manual_seed(0)
+    return RideCalibrator().eval()
+
+
+class TestStep:
+    def test_shapes_and_state(self, model):
+        x = _frame(0, flow=True)
+        s = model.init_state(2, H, W)
+        out, s2 = model.step(x, s)
+        assert out.depth.shape == out.delta_sp.shape == out.delta_tmp.shape == out.valid.shape == (2, 1, H, W)
+        assert out.eta.shape == out.anchor_valid.shape == (2, 40)
+        for t in (out.alpha_global, out.alpha_obs, out.gain, out.drift, out.obs_valid):
+            assert t.shape == (2,)
+        assert out.gate.shape == (2, 1, H // 8, W // 8)
+        assert s2.hidden.shape == s.hidden.shape == (2, 16, H // 8, W // 8)
+        assert s2.g_prev.shape == (2, 16) and s2.has_prev.all() and s2.initialised.all()
+        assert not s.has_prev.any() and not s.initialised.any()  # the input state is not modified
+
+    def test_state_bytes_at_320x240(self):
+        # 16·30·40·4 (hidden) + 16·4 (g_prev) + 4 (α) + 1 + 1 (flags)
+        assert init_state(1, 240, 320).nbytes() == 76870
+
+    def test_five_step_causal_run(self, model):
+        s = model.init_state(2, H, W)
+        alphas = []
+        with torch.inference_mode():
+            for t in range(5):
+                x = _frame(t, flow=t > 0)
+                out, s = model.step(x, s)
+                v = out.valid
+                assert v.any() and not v[x.floor_mask].any()
+                assert torch.isfinite(out.depth).all() and (out.depth[v] > 0).all() and (out.depth[~v] == 0).all()
+                # all residuals are 0.7 ± 0.01: Eq. 7 gives 0.7 whatever η
+                assert torch.allclose(out.alpha_obs, torch.full((2,), 0.7), atol=0.01)
+                alphas.append(out.alpha_global)
+        assert torch.allclose(alphas[0], _first_obs(model), atol=0)     # frame 0 initialises directly
+        assert all(torch.isfinite(a).all() and (a - 0.7).abs().max() < 0.15 for a in alphas)
+
+    def test_no_state_on_the_module(self, model):
+        x, other = _frame(3, flow=True), _frame(4, flow=True)
+        with torch.inference_mode():
+            a, sa = model.step(x, model.init_state(2, H, W))
+            model.step(other, model.step(other, model.init_state(2, H, W))[1])  # anything in between
+            b, sb = model.step(x, model.init_state(2, H, W))
+        for name in ("depth", "valid", "alpha_global", "eta", "delta_sp", "delta_tmp", "gain", "gate"):
+            assert torch.equal(getattr(a, name), getattr(b, name)), name
+        assert all(torch.equal(u, w) for u, w in zip(sa.tensors().values(), sb.tensors().values()))
+
+    def test_metric_output_invalid_until_initialised(self, model):
+        x = _frame(0)
+        x.pad[:, 7:] = True                                   # 7 anchors < 8: no valid α_obs
+        with torch.inference_mode():
+            out, s = model.step(x, model.init_state(2, H, W))
+            assert not out.obs_valid.any() and not out.valid.any() and (out.depth == 0).all()
+            assert not s.initialised.any() and (s.alpha_global == 0).all() and (out.gain == 0).all()
+            out2, s2 = model.step(_frame(1), s)               # the first valid observation initialises
+        assert out2.valid.any() and s2.initialised.all() and (out2.gain == 1).all()
+        assert torch.equal(out2.alpha_global, out2.alpha_obs)
+
+    def test_no_anchors_keeps_memory(self, model):
+        with torch.inference_mode():
+            _, s = model.step(_frame(0), model.init_state(2, H, W))
+            x = _frame(1)
+            x.uv, x.z, x.pad = x.uv[:, :0], x.z[:, :0], x.pad[:, :0]
+            out, s2 = model.step(x, s)
+        assert out.eta.shape == (2, 0) and not out.obs_valid.any() and (out.gain == 0).all()
+        torch.testing.assert_close(s2.alpha_global, s.alpha_global + out.drift)
+        assert out.valid.any() and torch.isfinite(out.depth).all()
+
+    def test_gradients_reach_every_parameter(self):
+        torch.manual_seed(1)
+        m = RideCalibrator().train()
+        s = m.init_state(2, H, W)
+        loss = 0.0
+        for t in range(3):
+            x = _frame(10 + t, flow=t > 0, alpha=0.5 + 0.1 * t)
+            out, s = m.step(x, s)
+            target = torch.log(x.prior) + 0.6 + 0.05 * torch.sin(torch.arange(W) / 5.0)
+            loss = loss + (torch.log(out.depth.clamp_min(1e-6)) - target).abs()[out.valid].mean()
+        loss.backward()
+        missing = [n for n, p in m.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+        assert missing == []
+
+    def test_bad_inputs_raise(self, model):
+        x = _frame(0)
+        x.z = x.z[:, :5]
+        with pytest.raises(InvalidInputError, match="uv"):
+            model.step(x, model.init_state(2, H, W))
+        y = _frame(0)
+        with pytest.raises(InvalidInputError, match="state"):
+            model.step(y, model.init_state(1, H, W))
+        with pytest.raises(InvalidInputError, match="multiples"):
+            init_state(1, 60, 96)
+        with pytest.raises(ConfigError, match="hidden_channels"):
+            CalibratorConfig(hidden_channels=0)
+
+
+def _first_obs(model):
+    with torch.inference_mode():
+        out, _ = model.step(_frame(0), model.init_state(2, H, W))
+    return out.alpha_obs
+
+
+class TestAnchorResiduals:
+    def test_parity_with_numpy(self):
+        rng = np.random.default_rng(0)
+        prior = rng.uniform(0.5, 4.0, (2, 1, 12, 16))
+        floor = rng.random((2, 1, 12, 16)) < 0.1
+        uv = np.concatenate([rng.uniform(-1.5, 16.5, (2, 30, 2)),
+                             np.array([[[15.0, 11.0], [0.0, 0.0], [15.0, 5.5], [3.0, np.nan]]] * 2)], 1)
+        z = rng.uniform(0.5, 5.0, (2, 34))
+        z[:, 3] = -1.0
+        pad = np.zeros((2, 34), bool)
+        pad[:, 5] = True
+        res = anchor_residuals(*(torch.from_numpy(a) for a in (prior, floor, uv, z, pad)))
+        for b in range(2):
+            ref = np_anchor_residuals(prior[b, 0], floor[b, 0], uv[b], z[b], pad[b])
+            np.testing.assert_array_equal(res.valid[b].numpy(), ref.valid)
+            np.testing.assert_allclose(res.p[b].numpy(), ref.p, atol=1e-12)
+            np.testing.assert_allclose(res.r[b].numpy(), ref.r, atol=1e-12)
+        assert res.valid.sum() > 20 and not res.valid[:, 3].any()
+
+
+class TestMaskedMedian:
+    def test_known_values(self):
+        x = torch.tensor([[5.0, 1.0, 3.0, 100.0], [4.0, 2.0, 8.0, 6.0], [1.0, 2.0, 3.0, 4.0]])
+        m = torch.tensor([[True, True, True, False], [True] * 4, [False] * 4])
+        med, n = masked_median(x, m)
+        assert med.tolist() == [3.0, 5.0, 0.0] and n.tolist() == [3, 4, 0]
+
+
+class TestRobustScaleObs:
+    @pytest.mark.parametrize("n, outliers, eta_kind", [(0, 0, "none"), (5, 0, "rand"), (8, 0, "none"),
+                                                        (9, 3, "rand"), (20, 6, "rand"), (64, 20, "rand"),
+                                                        (31, 0, "ones")])
+    def test_parity_with_numpy(self, n, outliers, eta_kind):
+        rng = np.random.default_rng(n + outliers)
+        M = 70
+        r = rng.normal(0.3, 0.05, (3, M))
+        r[:, :outliers] += rng.uniform(-2, 2, (3, outliers))
+        valid = np.zeros((3, M), bool)
+        for b in range(3):
+            valid[b, rng.choice(M, n, replace=False)] = True
+        r[~valid] = 0.0
+        eta = None if eta_kind == "none" else (np.ones((3, M)) if eta_kind == "ones" else rng.random((3, M)))
+        a, v = robust_scale_obs(torch.from_numpy(r), torch.from_numpy(valid),
+                                None if eta is None else torch.from_numpy(eta))
+        for b in range(3):
+            ref = robust_scale(r[b], valid[b], None if eta is None else eta[b])
+            assert bool(v[b]) == ref.valid
+            assert abs(float(a[b]) - ref.alpha_obs) < 1e-6
+        cw = cauchy_weights(torch.from_numpy(r), torch.from_numpy(valid),
+                            None if eta is None else torch.from_numpy(eta))
+        np.testing.assert_allclose(cw.weights[0].numpy(), robust_scale(r[0], valid[0], None if eta is None
+                                                                        else eta[0]).weights, atol=1e-12)
+
+    def test_parity_float32(self):
+        # float32 inputs (the step's dtype) against the float64 reference: rounding of r (~1e-7
+        # relative) sets the bound
+        rng = np.random.default_rng(7)
+        r = rng.normal(0.5, 0.1, (4, 200)).astype(np.float32)
+        r[:, :40] += rng.uniform(-1, 1, (4, 40)).astype(np.float32)
+        valid = rng.random((4, 200)) < 0.8
+        eta = rng.random((4, 200)).astype(np.float32)
+        a, _ = robust_scale_obs(torch.from_numpy(r), torch.from_numpy(valid), torch.from_numpy(eta))
+        ref = [robust_scale(r[b], valid[b], eta[b]).alpha_obs for b in range(4)]
+        np.testing.assert_allclose(a.numpy(), ref, atol=1e-6)
+
+    def test_coincident_residuals_and_all_weights_zero(self):
+        r = torch.full((1, 10), 0.25, dtype=torch.float64)
+        valid = torch.ones(1, 10, dtype=torch.bool)
+        a, v = robust_scale_obs(r, valid)
+        assert bool(v) and float(a) == pytest.approx(0.25, abs=1e-12)   # γ = 0 + ε keeps κ defined
+        a, v = robust_scale_obs(r, valid, torch.zeros(1, 10, dtype=torch.float64))
+        assert not bool(v) and float(a) == 0.0 and torch.isfinite(a).all()
+
+    def test_differentiable_in_eta(self):
+        rng = np.random.default_rng(3)
+        r = torch.from_numpy(rng.normal(0, 0.2, (2, 16)))
+        eta = torch.rand(2, 16, dtype=torch.float64, requires_grad=True)
+        a, v = robust_scale_obs(r, torch.ones(2, 16, dtype=torch.bool), eta)
+        a.sum().backward()
+        assert v.all() and torch.isfinite(eta.grad).all() and eta.grad.abs().sum() > 0
+        # an invalid observation gives zero, finite gradients
+        eta2 = torch.rand(1, 16, dtype=torch.float64, requires_grad=True)
+        a2, v2 = robust_scale_obs(r[:1], torch.arange(16).unsqueeze(0) < 5, eta2)
+        a2.sum().backward()
+        assert not v2.any() and torch.equal(eta2.grad, torch.zeros_like(eta2))
+
+
+class TestAnchorReliability:
+    def _inputs(self, seed=0, M=48):
+        x = _frame(seed, B=2, M=M, noise=0.05)
+        x.z[:, :6] *= 2.0                                        # a few outliers
+        res = anchor_residuals(x.prior, x.floor_mask, x.uv, x.z, x.pad)
+        return x, res
+
+    def test_range(self):
+        torch.manual_seed(0)
+        net = AnchorReliability()
+        x, res = self._inputs()
+        eta = net(x.uv, x.z, res, x.pad, (H, W))
+        assert eta.shape == (2, 48) and ((eta >= 0) & (eta <= 1)).all() and eta.std() > 0
+
+    def test_permutation_equivariant(self):
+        torch.manual_seed(0)
+        net = AnchorReliability()
+        x, res = self._inputs(1)
+        eta = net(x.uv, x.z, res, x.pad, (H, W))
+        perm = torch.randperm(48)
+        res_p = type(res)(*(t[:, perm] for t in res))
+        eta_p = net(x.uv[:, perm], x.z[:, perm], res_p, x.pad[:, perm], (H, W))
+        torch.testing.assert_close(eta_p, eta[:, perm], atol=1e-6, rtol=0)   # float sum order only
+
+    def test_padding_changes_nothing(self):
+        torch.manual_seed(0)
+        net = AnchorReliability()
+        x, res = self._inputs(2, M=30)
+        eta = net(x.uv, x.z, res, x.pad, (H, W))
+        # 20 padding slots with garbage, interleaved with the real anchors
+        g = torch.Generator().manual_seed(5)
+        M2 = 50
+        slots = torch.randperm(M2, generator=g)[:30].sort().values
+        uv = torch.rand(2, M2, 2, generator=g) * 1000 - 300
+        uv[:, 0, 0] = float("nan")
+        z = torch.rand(2, M2, generator=g) * 50
+        pad = torch.ones(2, M2, dtype=torch.bool)
+        uv[:, slots], z[:, slots], pad[:, slots] = x.uv, x.z, False
+        res2 = anchor_residuals(x.prior, x.floor_mask, uv, z, pad)
+        eta2 = net(uv, z, res2, pad, (H, W))
+        torch.testing.assert_close(eta2[:, slots], eta, atol=1e-6, rtol=0)
+        assert (eta2[pad] == 0).all()
+
+
+class TestGlobalScaleMemory:
+    def _run(self, mem, alpha_prev, init, alpha_obs, obs_valid, B=4):
+        g = torch.Generator().manual_seed(0)
+        return mem(torch.randn(B, 16, generator=g), torch.randn(B, 16, generator=g), torch.ones(B, dtype=torch.bool),
+                   alpha_prev, init, alpha_obs, obs_valid, torch.rand(B, N_SUPPORT, generator=g), torch.zeros(B))
+
+    def test_rules(self):
+        torch.manual_seed(0)
+        mem = GlobalScaleMemory()
+        init = torch.tensor([False, False, True, True])
+        obs_valid = torch.tensor([True, False, True, False])
+        alpha_prev = torch.tensor([0.0, 0.0, 1.0, 1.0])
+        alpha_obs = torch.tensor([0.4, 0.0, 1.5, 0.0])
+        u = self._run(mem, alpha_prev, init, alpha_obs, obs_valid)
+        # 0: first valid observation initialises directly
+        assert u.alpha_global[0] == 0.4 and u.initialised[0] and u.gain[0] == 1
+        # 1: invalid before initialisation: α stays 0, still not initialised, gain 0
+        assert u.alpha_global[1] == 0 and not u.initialised[1] and u.gain[1] == 0 and u.drift[1] == 0
+        # 2: Eq. 9 with K in [0, 1]
+        a_pred = 1.0 + u.drift[2]
+        assert 0 <= u.gain[2] <= 1 and u.alpha_pred[2] == a_pred
+        assert torch.allclose(u.alpha_global[2], a_pred + u.gain[2] * (1.5 - a_pred))
+        # 3: invalid after initialisation: gain 0, α = α⁻
+        assert u.gain[3] == 0 and u.alpha_global[3] == u.alpha_pred[3] == 1.0 + u.drift[3] and u.initialised[3]
+
+    def test_drift_bound_and_gain_range_under_saturation(self):
+        torch.manual_seed(0)
+        mem = GlobalScaleMemory()
+        with torch.no_grad():
+            for p in mem.parameters():
+                p.mul_(100.0)
+        B = 64
+        u = self._run(mem, torch.zeros(B), torch.ones(B, dtype=torch.bool), torch.randn(B) * 5,
+                      torch.ones(B, dtype=torch.bool), B=B)
+        assert u.drift.abs().max() <= DRIFT_BOUND and u.drift.abs().max() > 0.9 * DRIFT_BOUND
+        assert ((u.gain >= 0) & (u.gain <= 1)).all()
+
+
+class TestRasterise:
+    def test_each_anchor_at_its_pixel(self):
+        uv = torch.tensor([[[3.0, 2.0], [7.0, 0.0], [0.0, 5.0], [7.4, 5.3], [1.0, 1.0]]])
+        vals = torch.tensor([[[1.0], [2.0], [3.0], [4.0], [9.0]]])
+        live = torch.tensor([[True, True, True, True, False]])
+        sums, counts = rasterise(uv, vals, live, (6, 8), (6, 8))
+        expect = torch.zeros(6, 8)
+        expect[2, 3], expect[0, 7], expect[5, 0], expect[5, 7] = 1.0, 2.0, 3.0, 4.0
+        assert torch.equal(sums[0, 0], expect) and torch.equal(counts[0, 0], (expect > 0).float())
+        # at stride 4 each anchor lands in the cell holding its pixel: ⌊(u + 0.5) / 4⌋
+        sums4, _ = rasterise(uv, vals, live, (8, 16), (2, 4))
+        e4 = torch.zeros(2, 4)   # rows ⌊(2.5, 0.5, 5.5, 5.8) / 4⌋ = (0, 0, 1, 1), columns (0, 1, 0, 1)
+        e4[0, 0], e4[0, 1], e4[1, 0], e4[1, 1] = 1.0, 2.0, 3.0, 4.0
+        assert torch.equal(sums4[0, 0], e4)
+
+    def test_prompt_channels(self):
+        uv = torch.tensor([[[4.0, 4.0], [13.0, 9.0]]])
+        r = torch.tensor([[0.5, 0.2]])
+        w = torch.tensor([[0.8, 0.5]])
+        eta = torch.tensor([[0.9, 0.6]])
+        floor = torch.zeros(1, 1, 16, 16, dtype=torch.bool)
+        floor[..., :4, :4] = True
+        p = anchor_prompts(uv, r, torch.ones(1, 2, dtype=torch.bool), w, eta, torch.tensor([0.1]), floor, (4, 4))
+        assert p.shape == (1, 5, 4, 4)
+        assert p[0, 0, 1, 1] == pytest.approx(0.8 * 0.4) and p[0, 0, 2, 3] == pytest.approx(0.5 * 0.1)
+        assert p[0, 1, 1, 1] == pytest.approx(0.9) and p[0, 2].sum() == 2 and p[0, 2, 2, 3] == 1
+        assert p[0, 4, 0, 0] == 1 and p[0, 4].sum() == 1 and p[0, 3].max() <= 1
+
+
+class TestBounds:
+    def test_spatial_delta_bounded(self):
+        torch.manual_seed(0)
+        dec = SpatialDecoder()
+        feats = (torch.randn(1, 16, 16, 24), torch.randn(1, 24, 8, 12), torch.randn(1, 32, 4, 6))
+        args = (torch.randn(1, 5, 16, 24), torch.randn(1, 1, H, W), feats)
+        _, d = dec(*args)
+        assert d.shape == (1, 1, H, W) and d.abs().max() < SPATIAL_BOUND
+        with torch.no_grad():
+            for p in dec.parameters():
+                p.mul_(30.0)
+            _, d = dec(*args)
+        assert d.abs().max() <= SPATIAL_BOUND and d.abs().max() > 0.9 * SPATIAL_BOUND  # saturated, still bounded
+
+    def test_temporal_delta_bounded(self):
+        torch.manual_seed(0)
+        tm = TemporalModule()
+        x = _frame(0, B=1, flow=True)
+        args = (torch.randn(1, 16, 8, 12), torch.ones(1, dtype=torch.bool), x.flow, torch.randn(1, 24, 8, 12),
+                torch.randn(1, 1, 8, 12), torch.randn(1, 5, 8, 12), torch.tensor([0.5]), torch.randn(1, 1, 8, 12),
+                (H, W))
+        out = tm(*args)
+        assert out.delta_tmp.shape == (1, 1, H, W) and out.delta_tmp.abs().max() < TEMPORAL_BOUND
+        assert ((out.gate >= 0) & (out.gate <= 1)).all()
+        with torch.no_grad():
+            for p in tm.parameters():
+                p.mul_(30.0)
+            out = tm(*args)
+        assert out.delta_tmp.abs().max() <= TEMPORAL_BOUND and out.delta_tmp.abs().max() > 0.8 * TEMPORAL_BOUND
+
+
+class TestTemporalAlignment:
+    def test_warp_parity_with_ride(self):
+        rng = np.random.default_rng(0)
+        x = rng.normal(size=(3, 7, 9)).astype(np.float32)
+        flow = rng.normal(0, 3, (7, 9, 2)).astype(np.float32)
+        got = warp(torch.from_numpy(x)[None], torch.from_numpy(flow).permute(2, 0, 1)[None])[0].numpy()
+        np.testing.assert_allclose(got, warp_reference(x, flow), atol=1e-5)  # float32 grid normalisation
+
+    def test_align_history_parity_with_ride(self):
+        rng = np.random.default_rng(1)
+        Hf, Wf, C = 48, 64, 4
+        hidden = rng.normal(size=(C, Hf // 8, Wf // 8)).astype(np.float32)
+        b = rng.normal(0, 6, (Hf, Wf, 2)).astype(np.float32)
+        c = rng.random((Hf, Wf)).astype(np.float32)
+        flow = FlowResult(backward=b, forward=np.zeros_like(b), fb_error=np.zeros_like(c),
+                          uncertainty=np.zeros_like(c), in_bounds=np.ones((Hf, Wf), bool), confidence=c)
+        ref = np_align_history(hidden, flow)
+        got = align_history(torch.from_numpy(hidden)[None], torch.from_numpy(b).permute(2, 0, 1)[None],
+                            torch.from_numpy(c)[None, None])[0].numpy()
+        assert np.abs(ref).max() > 0.1
+        np.testing.assert_allclose(got, ref, atol=1e-5)
+
+    def test_missing_flow_zeroes_history(self):
+        torch.manual_seed(0)
+        tm = TemporalModule()
+        hidden_prev = torch.randn(1, 16, 8, 12)
+        rest = (torch.randn(1, 24, 8, 12), torch.randn(1, 1, 8, 12), torch.randn(1, 5, 8, 12), torch.tensor([0.5]),
+                torch.randn(1, 1, 8, 12), (H, W))
+        yes = torch.ones(1, dtype=torch.bool)
+        with_flow = tm(hidden_prev, yes, _frame(0, B=1, flow=True).flow, *rest)
+        assert with_flow.aligned.abs().max() > 0
+        no_flow = tm(hidden_prev, yes, None, *rest)
+        assert torch.equal(no_flow.aligned, torch.zeros_like(hidden_prev))
+        # the result equals a step from a zero history: nothing of H_{t−1} leaks through
+        fresh = tm(torch.zeros_like(hidden_prev), yes, None, *rest)
+        assert torch.equal(no_flow.hidden, fresh.hidden) and torch.equal(no_flow.delta_tmp, fresh.delta_tmp)
+        # no previous frame: zero history even with flow
+        first = tm(hidden_prev, ~yes, _frame(0, B=1, flow=True).flow, *rest)
+        assert torch.equal(first.aligned, torch.zeros_like(hidden_prev))
+
+    def test_missing_flow_keeps_global_memory(self, model):
+        with torch.inference_mode():
+            _, s = model.step(_frame(0, flow=False), model.init_state(2, H, W))
+            x = _frame(1)
+            x.pad[:, 5:] = True                              # no valid observation either
+            out, s2 = model.step(x, s)
+        assert s2.initialised.all() and torch.equal(out.gain, torch.zeros(2))
+        torch.testing.assert_close(out.alpha_global, s.alpha_global + out.drift)
+        assert out.valid.any()
