@@ -15,6 +15,14 @@ from ride.errors import RideError
 log = logging.getLogger("ride")
 
 
+def _emit(table: str, result: dict, json_path: str | None) -> int:
+    """Print a command's table and write its JSON record where asked."""
+    print(table)
+    if json_path:
+        write_json(result, json_path)
+    return 0
+
+
 def _cmd_synth(a: argparse.Namespace) -> int:
     from ride.synth import generate_sequence
 
@@ -95,10 +103,7 @@ def _cmd_bench_render(a: argparse.Namespace) -> int:
 
     cases = [(100_000, 320, 240), (300_000, 640, 480)] if not a.quick else [(20_000, 160, 120)]
     res = bench_render(cases, repeats=a.repeats)
-    print(format_render_table(res))
-    if a.json:
-        write_json(res, a.json)
-    return 0
+    return _emit(format_render_table(res), res, a.json)
 
 
 def _cmd_reloc_eval(a: argparse.Namespace) -> int:
@@ -128,10 +133,7 @@ def _cmd_reloc_eval(a: argparse.Namespace) -> int:
         result["matchers"][name] = evaluate_matcher(seq, gmap, matcher, noise_t_m=a.noise_t,
                                                     noise_r_deg=a.noise_r, seed=a.seed, frames=frames,
                                                     config=config, progress=not a.quiet)
-    print(format_table(result))
-    if a.json:
-        write_json(result, a.json)
-    return 0
+    return _emit(format_table(result), result, a.json)
 
 
 def _cmd_reloc_compare(a: argparse.Namespace) -> int:
@@ -154,10 +156,7 @@ def _cmd_reloc_compare(a: argparse.Namespace) -> int:
         result["configs"][name] = asdict(variants[name])
         result["variants"][name] = evaluate_matcher(seq, gmap, matcher, frames=frames,
                                                     config=variants[name], progress=not a.quiet)
-    print(format_compare(result))
-    if a.json:
-        write_json(result, a.json)
-    return 0
+    return _emit(format_compare(result), result, a.json)
 
 
 def _cmd_demo(a: argparse.Namespace) -> int:
