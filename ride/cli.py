@@ -159,6 +159,20 @@ def _cmd_reloc_compare(a: argparse.Namespace) -> int:
     return _emit(format_compare(result), result, a.json)
 
 
+def _cmd_eval(a: argparse.Namespace) -> int:
+    from ride.depth_eval import evaluate_depth, format_table
+    from ride.ply import read_ply
+    from ride.sequence import Sequence
+
+    seq = Sequence(a.seq)
+    result = evaluate_depth(seq, prior_spec=a.prior, anchors=a.anchors, methods=a.methods.split(","),
+                            gmap=read_ply(a.map) if a.map else None,
+                            frames=list(range(0, len(seq), a.every)), seed=a.seed,
+                            outage=tuple(a.outage) if a.outage else None, matcher=a.matcher,
+                            progress=not a.quiet)
+    return _emit(format_table(result), result, a.json)
+
+
 def _cmd_demo(a: argparse.Namespace) -> int:
     from ride.demo import run_demo
 
@@ -247,6 +261,20 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--quiet", action="store_true")
     rc.add_argument("--json")
     rc.set_defaults(fn=_cmd_reloc_compare)
+
+    ev = sub.add_parser("eval", help="dense metric depth: methods on one prior and one anchor protocol")
+    ev.add_argument("seq")
+    ev.add_argument("--map", help="the metric 3DGS map (needed for --anchors reloc and --prior map)")
+    ev.add_argument("--prior", required=True, help="onnx:PATH | map | simulated[:SEED]")
+    ev.add_argument("--anchors", default="rgbd", help="rgbd (registered depth, with held-out anchors) | reloc")
+    ev.add_argument("--methods", default="uniform_median,robust_scale,least_squares,unscaled_prior")
+    ev.add_argument("--every", type=int, default=1, help="evaluate every K-th frame")
+    ev.add_argument("--outage", type=int, nargs=2, metavar=("START", "LEN"), help="frames without anchors")
+    ev.add_argument("--matcher", default="xfeat_mnn", help="reloc mode's matcher")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--quiet", action="store_true")
+    ev.add_argument("--json")
+    ev.set_defaults(fn=_cmd_eval)
 
     d = sub.add_parser("demo", help="the main job on an embedded default (nothing to download)")
     d.add_argument("--out", default="out/demo")

@@ -61,3 +61,16 @@ def test_bad_map_is_a_clear_error(tiny_seq, tmp_path, capsys):
     bad.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nend_header\n")
     assert main(["map", "info", str(bad)]) == 2
     assert "bad.ply: missing vertex properties" in capsys.readouterr().err
+
+
+def test_depth_eval_json(tiny_seq, tmp_path):
+    js = tmp_path / "eval.json"
+    assert main(["eval", str(tiny_seq), "--prior", "simulated:1", "--anchors", "rgbd", "--every", "2",
+                 "--outage", "4", "2", "--quiet", "--json", str(js)]) == 0
+    r = json.loads(js.read_text())
+    assert r["simulated_prior"] is True and len(r["frames"]) == 6
+    for name in ("uniform_median", "robust_scale", "least_squares"):
+        m = r["methods"][name]
+        assert {"abs_rel", "delta1", "heldout", "tge", "coverage"} <= set(m)
+        assert m["abs_rel"] < r["methods"]["unscaled_prior"]["abs_rel"]
+        assert m["outage_coverage"] == 0.0   # per-frame baselines produce nothing without anchors
