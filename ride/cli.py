@@ -164,6 +164,11 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     from ride.ply import read_ply
     from ride.sequence import Sequence
 
+    if a.checkpoint:  # the learned calibrator is torch (models/), imported only when asked for
+        from models.eval_method import register_ride_methods
+        from models.train import load_checkpoint
+
+        register_ride_methods(load_checkpoint(a.checkpoint))
     seq = Sequence(a.seq)
     result = evaluate_depth(seq, prior_spec=a.prior, anchors=a.anchors, methods=a.methods.split(","),
                             gmap=read_ply(a.map) if a.map else None,
@@ -171,6 +176,14 @@ def _cmd_eval(a: argparse.Namespace) -> int:
                             outage=tuple(a.outage) if a.outage else None, matcher=a.matcher,
                             progress=not a.quiet)
     return _emit(format_table(result), result, a.json)
+
+
+def _train(argv: list[str]) -> int:
+    # Training lives in the torch package models/ (ARCHITECTURE.md §2); imported only here, and
+    # it parses its own arguments (ride train --help).
+    from models.train import main_train
+
+    return main_train(argv)
 
 
 def _cmd_demo(a: argparse.Namespace) -> int:
@@ -271,10 +284,14 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--every", type=int, default=1, help="evaluate every K-th frame")
     ev.add_argument("--outage", type=int, nargs=2, metavar=("START", "LEN"), help="frames without anchors")
     ev.add_argument("--matcher", default="xfeat_mnn", help="reloc mode's matcher")
+    ev.add_argument("--checkpoint", help="a trained calibrator (models/train.py); adds methods ride, ride_no_state")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--quiet", action="store_true")
     ev.add_argument("--json")
     ev.set_defaults(fn=_cmd_eval)
+
+    # Listed for --help; main() hands "ride train ..." to models.train before parsing.
+    sub.add_parser("train", help="staged training of the calibrator (needs torch: pip install '.[xfeat]')")
 
     d = sub.add_parser("demo", help="the main job on an embedded default (nothing to download)")
     d.add_argument("--out", default="out/demo")
@@ -285,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["train"]:
+        return _train(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")

@@ -1,0 +1,225 @@
+"""models/losses.py and models/train.py: hand values, overfit per stage, strict checkpoints, resume, TBPTT."""
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from models.calibrator import RideCalibrator
+from models.data import clip_step_inputs
+from models.losses import (exclusion_mask, focal_bce, loss_tgm, masked_mean, oracle_alpha,
+                           smooth_l1)
+from models.train import (TrainConfig, epoch_batches, load_checkpoint, make_checkpoint, make_dataset,
+                          read_checkpoint, save_checkpoint, sequence_roots, set_trainable, stage1_loss,
+                          stage2_loss, stage3_chunk, train)
+from ride.errors import ConfigError
+
+torch.set_num_threads(2)
+
+
+# ------------------------------------------------------------------ loss hand values
+
+def test_focal_bce_hand_values():
+    p = torch.tensor([0.9, 0.2])
+    y = torch.tensor([1.0, 0.0])
+    want = [-(0.1 ** 2) * math.log(0.9), -(0.2 ** 2) * math.log(0.8)]
+    assert float(focal_bce(p, y)) == pytest.approx(sum(want) / 2, rel=1e-5)
+    assert float(focal_bce(p, y, torch.tensor([True, False]))) == pytest.approx(want[0], rel=1e-5)
+    assert float(focal_bce(p, y, gamma=0.0)) == pytest.approx(-(math.log(0.9) + math.log(0.8)) / 2, rel=1e-5)
+
+
+def test_smooth_l1_hand_values():
+    pred, tgt = torch.tensor([0.5, 3.0, -2.0]), torch.zeros(3)
+    assert float(smooth_l1(pred, tgt)) == pytest.approx((0.125 + 2.5 + 1.5) / 3)
+    assert float(smooth_l1(pred, tgt, torch.tensor([True, False, False]))) == pytest.approx(0.125)
+    empty = smooth_l1(pred.requires_grad_(), tgt, torch.zeros(3, dtype=torch.bool))
+    assert float(empty.detach()) == 0.0 and empty.requires_grad
+
+
+def test_exclusion_mask():
+    uv = torch.tensor([[[10.2, 8.0], [0.0, 0.0]]])
+    pad = torch.tensor([[False, True]])
+    m = exclusion_mask(uv, pad, (20, 30))
+    assert m.shape == (1, 1, 20, 30)
+    assert not m[0, 0, 8, 10] and not m[0, 0, 8, 14] and not m[0, 0, 12, 10]   # distance 0 and 4: excluded
+    assert m[0, 0, 8, 15] and m[0, 0, 11, 13]                                  # 5 and √18 > 4: kept
+    assert m[0, 0, 0, 0]                                                       # padding slot draws nothing
+    assert int((~m).sum()) == 49                                               # lattice points within radius 4
+
+
+def test_tgm_zero_for_identical_temporal_behaviour():
+    g = torch.Generator().manual_seed(0)
+    err = torch.randn(1, 1, 16, 24, generator=g)
+    ok = torch.ones(1, 1, 16, 24, dtype=torch.bool)
+    flow = torch.zeros(1, 2, 16, 24)
+    conf = torch.ones(1, 1, 16, 24)
+    assert float(loss_tgm(err, err, ok, ok, flow, conf)) == pytest.approx(0.0, abs=1e-6)
+    # an error field shifted by one pixel, with the flow describing the shift: still 0 where defined
+    flow[:, 0] = 1.0
+    prev = torch.roll(err, 1, dims=-1)
+    assert float(loss_tgm(err, prev, ok, ok, flow, conf)) == pytest.approx(0.0, abs=1e-6)
+    # a temporal flicker of +0.1 everywhere costs exactly 0.1
+    assert float(loss_tgm(err + 0.1, err, ok, ok, torch.zeros_like(flow), conf)) == pytest.approx(0.1, rel=1e-5)
+
+
+def test_oracle_alpha_median():
+    lp = torch.zeros(2, 1, 2, 2)
+    lg = torch.tensor([1.0, 2.0, 3.0, 10.0]).view(1, 1, 2, 2).repeat(2, 1, 1, 1)
+    ok = torch.ones(2, 1, 2, 2, dtype=torch.bool)
+    ok[1, 0, 1, 1] = False
+    a, v = oracle_alpha(lp, lg, ok)
+    assert a.tolist() == pytest.approx([2.5, 2.0]) and v.all()
+
+
+def test_masked_mean_weighted():
+    x = torch.tensor([1.0, 3.0, 100.0])
+    assert float(masked_mean(x, torch.tensor([True, True, False]), torch.tensor([1.0, 3.0, 1.0]))) == 2.5
+
+
+# ------------------------------------------------------------------ training on tiny sequences
+
+@pytest.fixture(scope="module")
+def cfg(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train_data")
+    c = TrainConfig(data_root=str(root), n_seeds=3, split_fractions=(0.34, 0.33, 0.33), n_frames=7, width=160,
+                    height=120, n_gaussians=40_000, epochs=(1, 1, 1), steps_per_epoch=3, batch_size=2,
+                    batch_size_stage3=1, checkpoint_every=2, val_max_batches=1)
+    return c
+
+
+@pytest.fixture(scope="module")
+def roots(cfg):
+    from models.data import split_seeds
+    r = sequence_roots(cfg)
+    assert set(split_seeds(3, cfg.split_fractions)["test"]).isdisjoint(
+        int(p.name.split("_")[1]) for p in r["train"] + r["val"])
+    return r
+
+
+def _overfit(loss_fn, model, stage, steps=30, lr=1e-2):
+    params = set_trainable(model, stage)
+    opt = torch.optim.AdamW(params, lr=lr)
+    losses = []
+    for _ in range(steps):
+        loss = loss_fn()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    return losses
+
+
+@pytest.mark.parametrize("stage", [1, 2])
+def test_stage12_overfits_fixed_batch(cfg, roots, stage):
+    torch.manual_seed(0)
+    ds = make_dataset(stage, roots["train"], cfg, seed=0)
+    batch = torch.utils.data.default_collate([ds[0], ds[3]])
+    model = RideCalibrator()
+    fn = stage1_loss if stage == 1 else stage2_loss
+    losses = _overfit(lambda: fn(model, batch, cfg.weights)[0], model, stage, steps=40 if stage == 1 else 30)
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+def test_stage3_overfits_fixed_chunk_and_detaches(cfg, roots):
+    torch.manual_seed(0)
+    ds = make_dataset(3, roots["train"], cfg, seed=0)
+    assert len(ds) >= 1 and ds.config.clip_len == 5
+    batch = torch.utils.data.default_collate([ds[0]])
+    B, T, _, H, W = batch["image"].shape
+    model = RideCalibrator()
+
+    def fn():
+        loss, _, state, _ = stage3_chunk(model, batch, model.init_state(B, H, W), cfg.weights)
+        return loss
+
+    losses = _overfit(fn, model, 3, steps=25)
+    assert losses[-1] < 0.7 * losses[0], losses
+    # TBPTT: the state handed to the next chunk is cut from the graph
+    loss, _, state, _ = stage3_chunk(model, batch, model.init_state(B, H, W), cfg.weights)
+    assert loss.requires_grad
+    for k, v in state.tensors().items():
+        assert not v.requires_grad and v.grad_fn is None, k
+    assert bool(state.initialised.all()) and bool(state.has_prev.all())
+
+
+def test_stage3_batches_are_contiguous_chunks(cfg, roots):
+    ds = make_dataset(3, roots["train"], cfg, seed=0)
+    b = epoch_batches(3, ds, replace(cfg, steps_per_epoch=None), 0)
+    assert b[0][1] is True
+    for (i0, _), (i1, r1) in zip(b, b[1:]):
+        if not r1:
+            for a, c in zip(i0, i1):
+                (s0, e0), (s1, e1) = ds.index[a], ds.index[c]
+                assert s0 == s1 and e1 == e0 + cfg.chunk_len
+
+
+def test_checkpoint_roundtrip_and_strictness(cfg, tmp_path, roots):
+    torch.manual_seed(1)
+    model = RideCalibrator()
+    path = save_checkpoint(make_checkpoint(model, cfg, 2, {"x": 1.0}), tmp_path / "c.pt")
+    back = load_checkpoint(path)
+    ds = make_dataset(2, roots["train"], cfg, seed=0)
+    batch = torch.utils.data.default_collate([ds[0]])
+    x = clip_step_inputs(batch, 0)
+    B, _, H, W = x.image.shape
+    model.eval()
+    with torch.no_grad():
+        o1, s1 = model.step(x, model.init_state(B, H, W))
+        o2, s2 = back.step(x, back.init_state(B, H, W))
+    assert torch.equal(o1.depth, o2.depth) and torch.equal(s1.hidden, s2.hidden)
+
+    ck = read_checkpoint(path)
+    bad = dict(ck)
+    del bad["state_dict"]["encoder.stem.0.weight" if "encoder.stem.0.weight" in bad["state_dict"]
+                          else next(iter(bad["state_dict"]))]
+    torch.save(bad, tmp_path / "missing.pt")
+    with pytest.raises(ConfigError, match="state_dict"):
+        load_checkpoint(tmp_path / "missing.pt")
+    ck = read_checkpoint(path)
+    torch.save({**ck, "format_version": 2}, tmp_path / "ver.pt")
+    with pytest.raises(ConfigError, match="format_version"):
+        load_checkpoint(tmp_path / "ver.pt")
+    torch.save({**ck, "extra": 1}, tmp_path / "extra.pt")
+    with pytest.raises(ConfigError, match="unknown keys"):
+        load_checkpoint(tmp_path / "extra.pt")
+    c2 = dict(ck["config"], bogus=3)
+    from models.train import config_hash
+    torch.save({**ck, "config": c2, "config_hash": config_hash(c2, ck["train_config"])}, tmp_path / "cfg.pt")
+    with pytest.raises(ConfigError, match="unknown keys"):
+        load_checkpoint(tmp_path / "cfg.pt")
+    torch.save({**ck, "config_hash": "0" * 64}, tmp_path / "hash.pt")
+    with pytest.raises(ConfigError, match="config_hash"):
+        load_checkpoint(tmp_path / "hash.pt")
+
+
+def test_train_all_and_resume(cfg, roots, tmp_path):
+    out = tmp_path / "run"
+    r = train("all", cfg, out)
+    assert set(r["stages"]) == {1, 2, 3}
+    log = __import__("json").loads((out / "train_log.json").read_text())["epochs"]
+    assert [e["stage"] for e in log] == [1, 2, 3] and all("abs_rel" in e["val"] for e in log)
+    m = load_checkpoint(out / "calibrator.pt")
+    assert isinstance(m, RideCalibrator)
+
+    # resume: interrupt stage 1 after a checkpoint, then continue
+    c2 = replace(cfg, epochs=(2, 1, 1), checkpoint_every=2)
+    out2 = tmp_path / "resume"
+    import models.train as T
+    real = T.evaluate
+    calls = {"n": 0}
+
+    def boom(*a, **k):
+        calls["n"] += 1
+        raise KeyboardInterrupt
+    T.evaluate = boom
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train(1, c2, out2)
+    finally:
+        T.evaluate = real
+    ck = read_checkpoint(out2 / "resume.pt")
+    assert ck["step"] == 2 and ck["epoch"] == 0 and ck["epoch_step"] == 2 and ck["optimizer"]["state"]
+    r2 = train(1, c2, out2, resume=True)
+    assert r2["stages"][1]["steps"] == 2 * 3      # 2 epochs × 3 steps, counted from the saved step
+    assert not (out2 / "resume.pt").exists()
