@@ -603,8 +603,9 @@ def main_train(argv: list[str] | None = None) -> int:
     p.add_argument("--data", required=True, help="training data root (ride synth sequences seed_<s>/)")
     p.add_argument("--out", required=True, help="output folder (checkpoints, train_log.json)")
     p.add_argument("--resume", action="store_true")
-    p.add_argument("--n-seeds", type=int, default=TrainConfig.n_seeds)
-    p.add_argument("--n-frames", type=int, default=TrainConfig.n_frames)
+    defaults = {f.name: f.default for f in fields(TrainConfig)}  # slots: no class-level defaults
+    p.add_argument("--n-seeds", type=int, default=defaults["n_seeds"])
+    p.add_argument("--n-frames", type=int, default=defaults["n_frames"])
     p.add_argument("--epochs", type=int, nargs=3, default=None, metavar=("E1", "E2", "E3"))
     p.add_argument("--steps-per-epoch", type=int, default=None)
     p.add_argument("--w9", type=float, default=None, help="TGM weight (default: LossWeights.w9)")

@@ -223,3 +223,19 @@ def test_train_all_and_resume(cfg, roots, tmp_path):
     r2 = train(1, c2, out2, resume=True)
     assert r2["stages"][1]["steps"] == 2 * 3      # 2 epochs × 3 steps, counted from the saved step
     assert not (out2 / "resume.pt").exists()
+
+
+def test_ride_train_command_line(tmp_path):
+    """`ride train` end to end through the real CLI entry: defaults parse, data is generated,
+    a checkpoint and a log are written and the checkpoint loads strictly."""
+    from models.train import load_checkpoint
+    from ride.cli import main
+
+    out = tmp_path / "run"
+    rc = main(["train", "--stage", "1", "--data", str(tmp_path / "data"), "--out", str(out),
+               "--n-seeds", "3", "--n-frames", "6", "--epochs", "1", "1", "1", "--steps-per-epoch", "2"])
+    assert rc == 0
+    assert (out / "train_log.json").is_file()
+    ckpts = sorted(out.glob("*.pt"))
+    assert ckpts, "no checkpoint written"
+    assert load_checkpoint(ckpts[0]) is not None
