@@ -612,6 +612,9 @@ def main_train(argv: list[str] | None = None) -> int:
     p.add_argument("--sweep-w9", type=float, nargs="+", default=None,
                    help="choose w9 on the validation split (needs OUT/stage2.pt)")
     p.add_argument("--init", default=None, help="checkpoint to start a later stage from")
+    p.add_argument("--prior-weights", type=float, nargs=3, default=None, metavar=("SIM", "MAP", "ONNX"),
+                   help="prior mixture per clip: simulated, map, onnx (relative weights)")
+    p.add_argument("--onnx-prior", default=None, help="ONNX prior model for the onnx share (e.g. FastDepth)")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     kw: dict = {"data_root": a.data, "n_seeds": a.n_seeds, "n_frames": a.n_frames,
@@ -620,6 +623,8 @@ def main_train(argv: list[str] | None = None) -> int:
         kw["epochs"] = tuple(a.epochs)
     if a.w9 is not None:
         kw["weights"] = replace(LossWeights(), w9=a.w9)
+    if a.prior_weights is not None:
+        kw["priors"] = PriorMixConfig(weights=tuple(a.prior_weights), onnx_path=a.onnx_prior)
     cfg = TrainConfig(**kw)
     if a.sweep_w9:
         r = sweep_w9(cfg, a.sweep_w9, Path(a.out) / "w9_sweep", stage2_checkpoint=a.init or Path(a.out) / "stage2.pt")
