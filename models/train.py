@@ -216,11 +216,13 @@ def sequence_roots(config: TrainConfig, *, generate: bool = True) -> dict[str, l
     return out
 
 
-def make_dataset(stage: int, roots: list[Path], config: TrainConfig, *, seed: int) -> ClipDataset:
-    """Single-frame clips for stages 1–2; contiguous chunks (stride = length) with the case mixture for stage 3."""
+def make_dataset(stage: int, roots: list[Path], config: TrainConfig, *, seed: int,
+                 cases: bool = True) -> ClipDataset:
+    """Single-frame clips for stages 1–2; contiguous chunks (stride = length) for stage 3, with
+    the case mixture (outages, flicker, ...) unless ``cases`` is False (clean validation)."""
     if stage == 3:
-        cc = ClipConfig(clip_len=config.chunk_len, clip_stride=config.chunk_len, chunks=ChunkCaseConfig(),
-                        priors=config.priors)
+        cc = ClipConfig(clip_len=config.chunk_len, clip_stride=config.chunk_len,
+                        chunks=ChunkCaseConfig() if cases else None, priors=config.priors)
     else:
         cc = ClipConfig(clip_len=1, clip_stride=1, priors=config.priors)
     return ClipDataset(roots, cc, seed=seed)
@@ -463,7 +465,8 @@ def train_stage(stage: int, model: RideCalibrator, config: TrainConfig, out_dir:
     params = set_trainable(model, stage)
     opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
     ds = make_dataset(stage, roots["train"], config, seed=config.seed)
-    vds = make_dataset(stage, roots["val"], config, seed=config.seed + 10_000)
+    # Validation on clean clips for every stage, so the stages' numbers compare like for like.
+    vds = make_dataset(stage, roots["val"], config, seed=config.seed + 10_000, cases=False)
     log_path, resume_path = out_dir / "train_log.json", out_dir / "resume.pt"
     entries = _read_log(log_path)
     epoch = epoch_step = step = 0
