@@ -35,10 +35,8 @@ class BaselineConfig:
     floor_valid: bool = False                    # output depth on floor pixels (P = 1/ζ there is a placeholder)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.min_anchors, int) or isinstance(self.min_anchors, bool) or self.min_anchors < 1:
-            raise ConfigError(f"baseline.min_anchors must be an int >= 1, got {self.min_anchors!r}")
-        if not (np.isfinite(self.mad_eps) and self.mad_eps > 0):
-            raise ConfigError(f"baseline.mad_eps must be finite and > 0, got {self.mad_eps}")
+        # the scale settings have one validator: ScaleConfig's
+        _scale.ScaleConfig(min_anchors=self.min_anchors, mad_eps=self.mad_eps)
 
 
 @dataclass(frozen=True, slots=True)
