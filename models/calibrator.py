@@ -166,7 +166,7 @@ class RideCalibrator(nn.Module):
                           alpha_obs, obs_valid, support, mean_lp.view(B))                  # Eq. 8–9
 
         prompts = anchor_prompts(x.uv, res.r, res.valid, cw.weights, eta, upd.alpha_global, x.floor_mask,
-                                 tuple(f1.shape[-2:]))
+                                 tuple(f1.shape[-2:]), p_anchor=res.p, log_prior=log_p)
         q_sp, delta_sp = self.spatial(prompts, log_prior, (f1, f2, f3))                   # Eq. 10
         hw8 = tuple(f2.shape[-2:])
         tmp = self.temporal(state.hidden, state.has_prev, x.flow, f2, F.adaptive_avg_pool2d(log_prior, hw8),

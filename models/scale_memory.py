@@ -20,6 +20,7 @@ MAX_ANCHORS = 256       # Eq. 3: |A_t| ≤ 256, normalises the anchor-count feat
 N_SUPPORT = 7           # per-frame support statistics (support_stats)
 N_GAIN = N_SUPPORT + 4  # + mean predicted log depth, innovation, |innovation|, observation valid
 INNOVATION_CLIP = 3.0   # nepers; a larger innovation is a gross outlier either way
+GAIN_INIT = 0.9         # K_t of the untrained gain network: trust a valid observation by default
 
 
 class CauchyWeights(NamedTuple):
@@ -100,6 +101,10 @@ class GlobalScaleMemory(nn.Module):
         super().__init__()
         self.drift_net = nn.Sequential(nn.Linear(2 * g_channels, hidden), nn.ReLU(), nn.Linear(hidden, 1))
         self.gain_net = nn.Sequential(nn.Linear(N_GAIN, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        # A gain near 0.5 makes α_global lag every change of the prior's scale (docs/training.md,
+        # third run); training lowers it where observations are unreliable, from a trusting start.
+        with torch.no_grad():
+            self.gain_net[-1].bias.fill_(float(torch.logit(torch.tensor(GAIN_INIT))))
 
     def forward(self, g_t: Tensor,            # [B, Cg] GAP(F¹_t)
                 g_prev: Tensor,               # [B, Cg] GAP(F¹_{t−1}) (state)

@@ -9,6 +9,17 @@ convention of ARCHITECTURE.md §3), and the five channels are
     2  occupancy (1 where any anchor)
     3  neighbourhood support: 5×5 box mean of the occupancy
     4  the prior-floor mask, area-averaged to the cell
+    5–8  densified residual (Σ_i k_i w_i (r_i − α) / (Σ_i k_i w_i + τ)) and its support
+         1 − exp(−Σ_i k_i w_i) at two spatial scales, with a joint-bilateral kernel
+         k_i(x) = exp(−|x − u_i|² / 2σ_s² − (log P(x) − log p_i)² / 2σ_p²)
+         (σ_s = 0.04 and 0.10 of the image width, σ_p = 0.1 neper)
+
+Channels 5–8 are this project's addition to the paper's prompt maps: a tiny decoder cannot
+normalise sparse sums over the 20–40 px between anchors, and on icl_livingroom1 with FastDepth
+this non-learned interpolation alone lifts δ1 from 0.69 (robust scale) to 0.88 (docs/models.md).
+The decoder starts from it: q_sp = out(x) + skip(channels 5–8), with ``out`` initialised near zero and
+``skip`` reading the coarse densified residual / 0.3, so an untrained decoder already returns
+0.3 tanh(densified / 0.3) and training learns the refinement (edges, outlier areas).
 
 The decoder is top-down over F³ → F² → F¹ with the prompts (average-pooled to each level) and
 the normalised log prior; q_sp comes out at stride 4 and is bilinearly upsampled to H×W before
@@ -23,7 +34,12 @@ from torch import Tensor, nn
 
 from models.encoder import SeparableConv
 
-N_PROMPTS = 5
+N_SPARSE_PROMPTS = 5
+DENSE_SIGMAS = (0.04, 0.10)   # σ_s of the densified residual, share of the image width
+DENSE_SIGMA_LOG_PRIOR = 0.1   # σ_p, nepers of log P
+DENSE_TAU = 0.05              # Σ k w below this fades the densified residual to 0
+N_DENSE_PROMPTS = 2 * len(DENSE_SIGMAS)
+N_PROMPTS = N_SPARSE_PROMPTS + N_DENSE_PROMPTS
 SPATIAL_BOUND = 0.3   # Eq. 10
 SUPPORT_BOX = 5       # cells of the neighbourhood-support box (20 px at stride 4)
 
@@ -50,6 +66,38 @@ def rasterise(uv: Tensor,        # [B, M, 2] px in the H×W frame
     return sums.view(B, K, h, w), counts.view(B, 1, h, w)
 
 
+def densify(uv: Tensor,             # [B, M, 2] px in the H×W frame
+            values: Tensor,         # [B, M] per-anchor values (finite where weights > 0)
+            weights: Tensor,        # [B, M] ≥ 0, 0 = not drawn
+            log_p_anchor: Tensor,   # [B, M] log P at the anchors (finite where weights > 0)
+            log_p_cells: Tensor,    # [B, 1, h, w] log P area-averaged to the output grid
+            image_hw: tuple[int, int],
+            ) -> Tensor:
+    """Joint-bilateral kernel regression of the anchor values onto the h×w grid (channels 5–8 of
+    the module docstring): [B, 2·len(DENSE_SIGMAS), h, w] as (value, support) per scale."""
+    (H, W), (h, w) = image_hw, log_p_cells.shape[-2:]
+    B = uv.shape[0]
+    live = weights > 0
+    uvf = torch.where(live.unsqueeze(-1), uv, 0.0)
+    vals = torch.where(live, values, 0.0)
+    lpa = torch.where(live, log_p_anchor, 0.0)
+    dt = uv.dtype
+    cx = (torch.arange(w, dtype=dt, device=uv.device) + 0.5) * (W / w) - 0.5   # cell centres, px
+    cy = (torch.arange(h, dtype=dt, device=uv.device) + 0.5) * (H / h) - 0.5
+    dx2 = (cx.view(1, 1, w, 1) - uvf[:, None, None, :, 0]) ** 2                 # [B, 1, w, M]
+    dy2 = (cy.view(1, h, 1, 1) - uvf[:, None, None, :, 1]) ** 2                 # [B, h, 1, M]
+    dl2 = (log_p_cells.view(B, h, w, 1) - lpa[:, None, None, :]) ** 2           # [B, h, w, M]
+    bilateral = -dl2 / (2 * DENSE_SIGMA_LOG_PRIOR ** 2)
+    wt = torch.where(live, weights, 0.0)[:, None, None, :]
+    out = []
+    for frac in DENSE_SIGMAS:
+        sigma = frac * W
+        k = torch.exp(bilateral - (dx2 + dy2) / (2 * sigma * sigma)) * wt      # [B, h, w, M]
+        k_sum = k.sum(-1)
+        out += [(k * vals[:, None, None, :]).sum(-1) / (k_sum + DENSE_TAU), 1.0 - torch.exp(-k_sum)]
+    return torch.stack(out, 1)
+
+
 def anchor_prompts(uv: Tensor,            # [B, M, 2] px
                    r: Tensor,             # [B, M] log residuals (Eq. 4)
                    valid: Tensor,         # [B, M] bool, scale-valid
@@ -58,16 +106,26 @@ def anchor_prompts(uv: Tensor,            # [B, M, 2] px
                    alpha_global: Tensor,  # [B]
                    floor_mask: Tensor,    # [B, 1, H, W] bool
                    out_hw: tuple[int, int],
+                   *,
+                   p_anchor: Tensor | None = None,   # [B, M] prior at the anchors (dense prompts)
+                   log_prior: Tensor | None = None,  # [B, 1, H, W] log P (dense prompts)
                    ) -> Tensor:
-    """The five prompt maps of the module docstring, [B, 5, h, w]."""
+    """The prompt maps of the module docstring, [B, N_PROMPTS, h, w] (channels 5–8 need
+    ``p_anchor`` and ``log_prior``; without them only the five sparse maps are returned)."""
     H, W = floor_mask.shape[-2:]
     h, w = out_hw
-    vals = torch.stack([weights * (r - alpha_global.unsqueeze(-1)), eta], -1)
+    resid = torch.where(valid, r - alpha_global.unsqueeze(-1), 0.0)
+    vals = torch.stack([weights * resid, eta], -1)
     sums, counts = rasterise(uv, vals, valid, (H, W), out_hw)
     occ = (counts > 0).to(sums.dtype)
     support = F.avg_pool2d(occ, SUPPORT_BOX, stride=1, padding=SUPPORT_BOX // 2)
     floor = F.adaptive_avg_pool2d(floor_mask.to(sums.dtype), (h, w))
-    return torch.cat([sums[:, :1], sums[:, 1:] / counts.clamp_min(1.0), occ, support, floor], 1)
+    maps = [sums[:, :1], sums[:, 1:] / counts.clamp_min(1.0), occ, support, floor]
+    if p_anchor is not None and log_prior is not None:
+        w_dense = torch.where(valid, weights, 0.0)
+        lpa = torch.log(torch.where(valid, p_anchor, 1.0))
+        maps.append(densify(uv, resid, w_dense, lpa, F.adaptive_avg_pool2d(log_prior, (h, w)), (H, W)))
+    return torch.cat(maps, 1)
 
 
 class SpatialDecoder(nn.Module):
@@ -84,8 +142,15 @@ class SpatialDecoder(nn.Module):
         self.lat1 = nn.Conv2d(d_hi + c1 + N_PROMPTS + 1, d_lo, 1)
         self.blk1 = SeparableConv(d_lo, d_lo)
         self.out = nn.Conv2d(d_lo, 1, 3, padding=1)
+        self.skip = nn.Conv2d(N_DENSE_PROMPTS, 1, 1)
+        with torch.no_grad():   # start from 0.3 tanh(coarse densified residual / 0.3), see the docstring
+            self.out.weight.mul_(1e-2)   # near zero, not zero: gradients reach the decoder from step one
+            self.out.bias.zero_()
+            self.skip.weight.zero_()
+            self.skip.bias.zero_()
+            self.skip.weight[0, 2 * (len(DENSE_SIGMAS) - 1)] = 1.0 / SPATIAL_BOUND
 
-    def forward(self, prompts: Tensor,    # [B, 5, H/4, W/4] anchor_prompts at F¹'s size
+    def forward(self, prompts: Tensor,    # [B, N_PROMPTS, H/4, W/4] anchor_prompts at F¹'s size
                 log_prior: Tensor,        # [B, 1, H, W] normalised log P
                 feats: tuple[Tensor, Tensor, Tensor],  # F¹, F², F³
                 ) -> tuple[Tensor, Tensor]:
@@ -99,7 +164,7 @@ class SpatialDecoder(nn.Module):
         x = self.blk2(torch.relu(self.lat2(torch.cat([x, f2, p8], 1))))
         x = _up(x, f1)
         x = self.blk1(torch.relu(self.lat1(torch.cat([x, f1, prompts, lp4], 1))))
-        q_low = self.out(x)
+        q_low = self.out(x) + self.skip(prompts[:, N_SPARSE_PROMPTS:])
         q = F.interpolate(q_low, size=log_prior.shape[-2:], mode="bilinear", align_corners=False)
         return q_low, SPATIAL_BOUND * torch.tanh(q)
 

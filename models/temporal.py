@@ -21,6 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from models.spatial import N_PROMPTS
+
 TEMPORAL_BOUND = 0.3   # Eq. 14
 UPSAMPLE = 2           # learned convex upsampling factor (stride 8 → 4)
 
@@ -109,7 +111,7 @@ class ConvGRU(nn.Module):
 class TemporalModule(nn.Module):
     """Eq. 13–14 at stride 8. GRU inputs: F², log P, anchor prompts, α_global, q_sp, c_t, m_b."""
 
-    def __init__(self, feat_channels: int = 24, n_prompts: int = 5, hidden: int = 16):
+    def __init__(self, feat_channels: int = 24, n_prompts: int = N_PROMPTS, hidden: int = 16):
         super().__init__()
         self.hidden = hidden
         self.gru = ConvGRU(feat_channels + 1 + n_prompts + 1 + 1 + 2, hidden)

@@ -12,7 +12,8 @@ from models import CalibratorConfig, CalibratorInputs, FlowInputs, RideCalibrato
 from models.reliability import AnchorReliability, anchor_residuals, masked_median
 from models.scale_memory import (DRIFT_BOUND, N_SUPPORT, GlobalScaleMemory, cauchy_weights,
                                  robust_scale_obs)
-from models.spatial import SPATIAL_BOUND, SpatialDecoder, anchor_prompts, rasterise
+from models.spatial import (DENSE_SIGMAS, DENSE_TAU, N_PROMPTS, N_SPARSE_PROMPTS, SPATIAL_BOUND, SpatialDecoder,
+                            anchor_prompts, densify, rasterise)
 from models.temporal import TEMPORAL_BOUND, TemporalModule, align_history, warp
 from ride.calibration import anchor_residuals as np_anchor_residuals
 from ride.calibration import robust_scale
@@ -351,10 +352,54 @@ class TestRasterise:
         floor = torch.zeros(1, 1, 16, 16, dtype=torch.bool)
         floor[..., :4, :4] = True
         p = anchor_prompts(uv, r, torch.ones(1, 2, dtype=torch.bool), w, eta, torch.tensor([0.1]), floor, (4, 4))
-        assert p.shape == (1, 5, 4, 4)
+        assert p.shape == (1, N_SPARSE_PROMPTS, 4, 4)
         assert p[0, 0, 1, 1] == pytest.approx(0.8 * 0.4) and p[0, 0, 2, 3] == pytest.approx(0.5 * 0.1)
         assert p[0, 1, 1, 1] == pytest.approx(0.9) and p[0, 2].sum() == 2 and p[0, 2, 2, 3] == 1
         assert p[0, 4, 0, 0] == 1 and p[0, 4].sum() == 1 and p[0, 3].max() <= 1
+
+    def test_dense_prompts_values(self):
+        # one anchor at a cell centre: value there = w r' / (w + τ), support 1 − exp(−w); decays with
+        # distance at the scale's σ and with the log-prior difference at σ_p
+        H, W, h, w = 64, 64, 16, 16
+        uv = torch.tensor([[[9.5, 9.5]]], dtype=torch.float64)  # centre of cell (2, 2) at stride 4
+        val, wt = torch.tensor([[0.2]], dtype=torch.float64), torch.tensor([[0.8]], dtype=torch.float64)
+        lp_cells = torch.zeros(1, 1, h, w, dtype=torch.float64)
+        lp_cells[..., 8:, :] = 1.0                               # a depth step in the lower half
+        d = densify(uv, val, wt, torch.zeros(1, 1, dtype=torch.float64), lp_cells, (H, W))
+        assert d.shape == (1, 2 * len(DENSE_SIGMAS), h, w)
+        for k, frac in enumerate(DENSE_SIGMAS):
+            v, sup = d[0, 2 * k], d[0, 2 * k + 1]
+            assert float(v[2, 2]) == pytest.approx(0.8 * 0.2 / (0.8 + DENSE_TAU), rel=1e-12)
+            assert float(sup[2, 2]) == pytest.approx(1 - np.exp(-0.8), rel=1e-12)
+            kern = 0.8 * np.exp(-(4.0 * 4) ** 2 / (2 * (frac * W) ** 2))          # 4 cells = 16 px to the right
+            assert float(v[2, 6]) == pytest.approx(kern * 0.2 / (kern + DENSE_TAU), rel=1e-9)
+            across = 0.8 * np.exp(-(4.0 * 8) ** 2 / (2 * (frac * W) ** 2) - 1 / (2 * 0.1 ** 2))
+            assert float(v[10, 2]) == pytest.approx(across * 0.2 / (across + DENSE_TAU), rel=1e-9)
+            assert float(v[10, 2]) < 1e-3                                        # the step blocks it
+
+    def test_dense_prompts_ignore_padding_garbage(self):
+        floor = torch.zeros(1, 1, 32, 32, dtype=torch.bool)
+        lp = torch.randn(1, 1, 32, 32)
+        uv = torch.tensor([[[5.0, 6.0], [20.0, 20.0], [np.nan, 1e9]]])
+        r, wt, eta = torch.tensor([[0.3, -0.1, np.nan]]), torch.tensor([[0.9, 0.7, 0.0]]), torch.tensor([[1.0, 1.0, 0.0]])
+        valid = torch.tensor([[True, True, False]])
+        p = torch.tensor([[1.5, 2.0, np.nan]])
+        a = anchor_prompts(uv, r, valid, wt, eta, torch.tensor([0.05]), floor, (8, 8), p_anchor=p, log_prior=lp)
+        b = anchor_prompts(uv[:, :2], r[:, :2], valid[:, :2], wt[:, :2], eta[:, :2], torch.tensor([0.05]), floor,
+                           (8, 8), p_anchor=p[:, :2], log_prior=lp)
+        assert a.shape == (1, N_PROMPTS, 8, 8) and torch.isfinite(a).all()
+        assert torch.allclose(a, b, atol=1e-7)
+
+    def test_untrained_decoder_starts_from_densified_residual(self):
+        # out(x) starts near zero, skip reads the coarse densified residual / 0.3 (models/spatial.py)
+        torch.manual_seed(0)
+        dec = SpatialDecoder()
+        prompts = torch.zeros(1, N_PROMPTS, 16, 24)
+        prompts[:, N_SPARSE_PROMPTS + 2] = torch.linspace(-0.5, 0.5, 24)
+        feats = (torch.randn(1, 16, 16, 24), torch.randn(1, 24, 8, 12), torch.randn(1, 32, 4, 6))
+        q, _ = dec(prompts, torch.zeros(1, 1, 64, 96), feats)
+        expect = prompts[:, N_SPARSE_PROMPTS + 2:N_SPARSE_PROMPTS + 3] / SPATIAL_BOUND
+        assert (q - expect).abs().max() < 0.05 * expect.abs().max()
 
 
 class TestBounds:
@@ -362,7 +407,7 @@ class TestBounds:
         torch.manual_seed(0)
         dec = SpatialDecoder()
         feats = (torch.randn(1, 16, 16, 24), torch.randn(1, 24, 8, 12), torch.randn(1, 32, 4, 6))
-        args = (torch.randn(1, 5, 16, 24), torch.randn(1, 1, H, W), feats)
+        args = (torch.randn(1, N_PROMPTS, 16, 24), torch.randn(1, 1, H, W), feats)
         _, d = dec(*args)
         assert d.shape == (1, 1, H, W) and d.abs().max() < SPATIAL_BOUND
         with torch.no_grad():
@@ -376,7 +421,7 @@ class TestBounds:
         tm = TemporalModule()
         x = _frame(0, B=1, flow=True)
         args = (torch.randn(1, 16, 8, 12), torch.ones(1, dtype=torch.bool), x.flow, torch.randn(1, 24, 8, 12),
-                torch.randn(1, 1, 8, 12), torch.randn(1, 5, 8, 12), torch.tensor([0.5]), torch.randn(1, 1, 8, 12),
+                torch.randn(1, 1, 8, 12), torch.randn(1, N_PROMPTS, 8, 12), torch.tensor([0.5]), torch.randn(1, 1, 8, 12),
                 (H, W))
         out = tm(*args)
         assert out.delta_tmp.shape == (1, 1, H, W) and out.delta_tmp.abs().max() < TEMPORAL_BOUND
@@ -414,7 +459,7 @@ class TestTemporalAlignment:
         torch.manual_seed(0)
         tm = TemporalModule()
         hidden_prev = torch.randn(1, 16, 8, 12)
-        rest = (torch.randn(1, 24, 8, 12), torch.randn(1, 1, 8, 12), torch.randn(1, 5, 8, 12), torch.tensor([0.5]),
+        rest = (torch.randn(1, 24, 8, 12), torch.randn(1, 1, 8, 12), torch.randn(1, N_PROMPTS, 8, 12), torch.tensor([0.5]),
                 torch.randn(1, 1, 8, 12), (H, W))
         yes = torch.ones(1, dtype=torch.bool)
         with_flow = tm(hidden_prev, yes, _frame(0, B=1, flow=True).flow, *rest)

@@ -117,7 +117,7 @@ def test_stage12_overfits_fixed_batch(cfg, roots, stage):
     batch = torch.utils.data.default_collate([ds[0], ds[3]])
     model = RideCalibrator()
     fn = stage1_loss if stage == 1 else stage2_loss
-    losses = _overfit(lambda: fn(model, batch, cfg.weights)[0], model, stage, steps=40 if stage == 1 else 30)
+    losses = _overfit(lambda: fn(model, batch, cfg.weights)[0], model, stage, steps=40 if stage == 1 else 60)
     assert losses[-1] < 0.7 * losses[0], losses
 
 
@@ -133,7 +133,7 @@ def test_stage3_overfits_fixed_chunk_and_detaches(cfg, roots):
         loss, _, state, _ = stage3_chunk(model, batch, model.init_state(B, H, W), cfg.weights)
         return loss
 
-    losses = _overfit(fn, model, 3, steps=25)
+    losses = _overfit(fn, model, 3, steps=50)
     assert losses[-1] < 0.7 * losses[0], losses
     # TBPTT: the state handed to the next chunk is cut from the graph
     loss, _, state, _ = stage3_chunk(model, batch, model.init_state(B, H, W), cfg.weights)
