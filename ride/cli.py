@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from ride.bench import write_json
-from ride.errors import RideError
+from ride.errors import ConfigError, RideError
 
 log = logging.getLogger("ride")
 
@@ -186,6 +186,24 @@ def _train(argv: list[str]) -> int:
     return main_train(argv)
 
 
+def _cmd_export_prior(a: argparse.Namespace) -> int:
+    # export/ is torch code (ARCHITECTURE.md §2), imported only when this command runs
+    from export.prior_hf import SOURCE_KIND, export_hf_depth_anything
+
+    kind, src = a.source
+    if kind != SOURCE_KIND:
+        raise ConfigError(f"ride export prior --from: unknown source kind {kind!r} (known: {SOURCE_KIND})")
+    kw = {"input_size": tuple(a.input_size)} if a.input_size else {}
+    if a.opset is not None:
+        kw["opset"] = a.opset
+    r = export_hf_depth_anything(src, a.out, name=a.name, **kw)
+    h, w = r.sidecar["input_size"]
+    print(f"wrote {r.onnx_path} ({r.onnx_bytes / 1e6:.1f} MB, input [1, 3, {h}, {w}], output "
+          f"{r.sidecar['output']!r}) and {r.sidecar_path.name}; torch vs onnxruntime {r.parity_rel:.1e} of range "
+          f"({r.export_s:.1f} s). Use it as --prior onnx:{r.onnx_path}")
+    return 0
+
+
 def _cmd_demo(a: argparse.Namespace) -> int:
     from ride.demo import run_demo
 
@@ -292,6 +310,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     # Listed for --help; main() hands "ride train ..." to models.train before parsing.
     sub.add_parser("train", help="staged training of the calibrator (needs torch: pip install '.[xfeat]')")
+
+    x = sub.add_parser("export", help="ONNX artifacts for the runtime (needs pip install '.[export]')")
+    xs = x.add_subparsers(dest="export_cmd", required=True)
+    xp = xs.add_parser("prior", help="a Hugging Face Depth Anything checkpoint folder → an onnx: prior + sidecar")
+    xp.add_argument("--from", dest="source", nargs=2, required=True, metavar=("KIND", "DIR"),
+                    help="hf-depth-anything DIR (config.json + model.safetensors / pytorch_model.bin)")
+    xp.add_argument("--out", required=True, help="output folder for NAME.onnx and NAME.onnx.json")
+    xp.add_argument("--name", help="file stem (default: the checkpoint folder's name + _HxW)")
+    xp.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
+                    help="fixed network input, px, multiples of 14 (default 518 518)")
+    xp.add_argument("--opset", type=int, help="ONNX opset (default 18)")
+    xp.set_defaults(fn=_cmd_export_prior)
 
     d = sub.add_parser("demo", help="the main job on an embedded default (nothing to download)")
     d.add_argument("--out", default="out/demo")
