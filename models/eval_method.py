@@ -1,5 +1,19 @@
-"""The learned calibrator as a method of ``ride.depth_eval`` (which, being core, cannot import
-torch): ``register_ride_methods(calibrator)`` adds ``ride`` and the ablation ``ride_no_state``."""
+"""The learned calibrator as methods of ``ride.depth_eval`` (which, being core, cannot import
+torch): ``register_ride_methods(calibrator)`` adds ``ride``, the paper's "robust scale + spatial
+decoder" baseline and the ablations of its Table 2.
+
+| name | what changes against ``ride`` |
+|---|---|
+| ``ride`` | nothing: the full causal step, state carried |
+| ``ride_no_state`` | the state is reset every frame (no carry-over) |
+| ``robust_scale_spatial`` | per frame: α_obs (Eq. 7) + δ_sp (Eq. 10), no memory, no δ_tmp |
+| ``ride_shuffled_history`` | H_{t−1} is the ConvGRU state after a random earlier frame (seeded), not t−1 |
+| ``ride_shuffled_flow`` | b_t, c_t, m_b are those of a random other frame pair of the route (seeded) |
+| ``ride_no_flow_conf`` | c_t = m_b: the flow's confidence (Eq. 12) is replaced by its in-bounds mask |
+
+The shuffles draw from what the route has produced so far (causal), with a generator seeded per
+route, so a rerun gives the same numbers.
+"""
 
 from __future__ import annotations
 
@@ -7,24 +21,47 @@ import numpy as np
 import torch
 
 from models.calibrator import CalibratorInputs, FlowInputs, RideCalibrator
+from models.state import CalibratorState
 from ride.depth_eval import FrameInputs, register_method
 
-STRIDE = 16  # the calibrator needs H and W divisible by this; frames are cropped bottom/right
+STRIDE = 16   # the calibrator needs H and W divisible by this; frames are cropped bottom/right
+ABLATION_SEED = 0
 
 
 class RideMethod:
     """Streams frames through ``RideCalibrator.step`` with the state carried on this object
-    (one evaluation route = one session). ``carry_state=False`` resets it every frame (the
-    "no state carry-over" ablation of the paper's Table 2)."""
+    (one evaluation route = one session); ``variant`` selects an ablation of the module docstring."""
 
-    def __init__(self, calibrator: RideCalibrator, *, carry_state: bool = True, max_anchors: int = 256):
+    VARIANTS = ("full", "no_state", "spatial_only", "shuffled_history", "shuffled_flow", "no_flow_conf")
+
+    def __init__(self, calibrator: RideCalibrator, *, variant: str = "full", max_anchors: int = 256):
+        if variant not in self.VARIANTS:
+            raise ValueError(f"unknown RideMethod variant {variant!r}; choose from {self.VARIANTS}")
         self.calibrator = calibrator.eval()
-        self.carry_state = carry_state
+        self.variant = variant
         self.max_anchors = max_anchors
-        self.state = None
+        self.reset()
 
     def reset(self) -> None:
-        self.state = None
+        self.state: CalibratorState | None = None
+        self.rng = np.random.default_rng(ABLATION_SEED)
+        self.hidden_seen: list[torch.Tensor] = []   # ConvGRU states after each frame (shuffled_history)
+        self.flows_seen: list[FlowInputs] = []      # flows of the route so far (shuffled_flow)
+
+    def _flow(self, fi: FrameInputs, h: int, w: int) -> FlowInputs | None:
+        if fi.flow is None:
+            return None
+        f = fi.flow
+        flow = FlowInputs(torch.from_numpy(np.ascontiguousarray(f.backward[:h, :w].transpose(2, 0, 1)))[None],
+                          torch.from_numpy(np.ascontiguousarray(f.confidence[:h, :w]))[None, None],
+                          torch.from_numpy(np.ascontiguousarray(f.in_bounds[:h, :w]))[None, None])
+        if self.variant == "no_flow_conf":
+            flow = FlowInputs(flow.backward, flow.in_bounds.float(), flow.in_bounds)
+        elif self.variant == "shuffled_flow":
+            self.flows_seen.append(flow)
+            if len(self.flows_seen) > 1:   # any pair of the route but this frame's own
+                flow = self.flows_seen[int(self.rng.integers(len(self.flows_seen) - 1))]
+        return flow
 
     def _inputs(self, fi: FrameInputs, h: int, w: int) -> CalibratorInputs:
         keep = (fi.uv[:, 0] <= w - 1) & (fi.uv[:, 1] <= h - 1)
@@ -35,32 +72,41 @@ class RideMethod:
         uv_t[0, : len(z)] = torch.from_numpy(np.ascontiguousarray(uv, np.float32))
         z_t[0, : len(z)] = torch.from_numpy(np.ascontiguousarray(z, np.float32))
         pad[0, : len(z)] = False
-        flow = None
-        if fi.flow is not None:
-            f = fi.flow
-            flow = FlowInputs(torch.from_numpy(np.ascontiguousarray(f.backward[:h, :w].transpose(2, 0, 1)))[None],
-                              torch.from_numpy(np.ascontiguousarray(f.confidence[:h, :w]))[None, None],
-                              torch.from_numpy(np.ascontiguousarray(f.in_bounds[:h, :w]))[None, None])
         image = torch.from_numpy(np.ascontiguousarray(fi.image[:h, :w])).permute(2, 0, 1).float()[None] / 255.0
         prior = torch.from_numpy(np.ascontiguousarray(fi.prior.prior[:h, :w], np.float32))[None, None]
         floor = torch.from_numpy(np.ascontiguousarray(fi.prior.floor_mask[:h, :w]))[None, None]
-        return CalibratorInputs(image=image, prior=prior, floor_mask=floor, uv=uv_t, z=z_t, pad=pad, flow=flow)
+        return CalibratorInputs(image=image, prior=prior, floor_mask=floor, uv=uv_t, z=z_t, pad=pad,
+                                flow=self._flow(fi, h, w))
 
     def step(self, fi: FrameInputs) -> tuple[np.ndarray, np.ndarray]:
         H, W = fi.image.shape[:2]
         h, w = H // STRIDE * STRIDE, W // STRIDE * STRIDE
-        if self.state is None or not self.carry_state:
+        if self.state is None or self.variant in ("no_state", "spatial_only"):
             self.state = self.calibrator.init_state(1, h, w)
+        elif self.variant == "shuffled_history" and len(self.hidden_seen) > 1:
+            k = int(self.rng.integers(len(self.hidden_seen) - 1))   # any earlier frame but t−1
+            s = self.state
+            self.state = CalibratorState(s.alpha_global, s.initialised, s.g_prev, self.hidden_seen[k], s.has_prev)
         with torch.inference_mode():
             out, self.state = self.calibrator.step(self._inputs(fi, h, w), self.state)
+        if self.variant == "shuffled_history":
+            self.hidden_seen.append(self.state.hidden)
+        d = out.depth[0, 0]
+        if self.variant == "spatial_only":   # fresh state: α_global = α_obs; drop δ_tmp
+            d = torch.where(out.valid[0, 0], d * torch.exp(-out.delta_tmp[0, 0]), 0.0)
         depth = np.zeros((H, W), np.float32)
         valid = np.zeros((H, W), bool)
-        depth[:h, :w] = out.depth[0, 0].numpy()
+        depth[:h, :w] = d.numpy()
         valid[:h, :w] = out.valid[0, 0].numpy()
         return depth, valid
 
 
+METHOD_VARIANTS = {"ride": "full", "ride_no_state": "no_state", "robust_scale_spatial": "spatial_only",
+                   "ride_shuffled_history": "shuffled_history", "ride_shuffled_flow": "shuffled_flow",
+                   "ride_no_flow_conf": "no_flow_conf"}
+
+
 def register_ride_methods(calibrator: RideCalibrator, *, overwrite: bool = True) -> None:
-    """Make ``ride`` (full) and ``ride_no_state`` available to ``ride.depth_eval``."""
-    register_method("ride", lambda: RideMethod(calibrator), overwrite=overwrite)
-    register_method("ride_no_state", lambda: RideMethod(calibrator, carry_state=False), overwrite=overwrite)
+    """Make every name of ``METHOD_VARIANTS`` available to ``ride.depth_eval``."""
+    for name, variant in METHOD_VARIANTS.items():
+        register_method(name, lambda v=variant: RideMethod(calibrator, variant=v), overwrite=overwrite)
