@@ -30,3 +30,15 @@ def test_ride_keeps_depth_through_outage(seq):
     assert m["ride_no_state"]["outage_coverage"] == 0.0  # without state there is no scale to keep
     assert m["ride"]["abs_rel"] is not None and 0 < m["ride"]["abs_rel"] < 1.0
     assert m["ride"]["tge"] is not None
+
+
+def test_ablations_change_what_they_say(seq):
+    torch.manual_seed(0)
+    register_ride_methods(RideCalibrator(CalibratorConfig()))
+    names = ["ride", "robust_scale_spatial", "ride_shuffled_history", "ride_shuffled_flow", "ride_no_flow_conf"]
+    r = evaluate_depth(seq, prior_spec="simulated:2", anchors="rgbd", methods=names, outage=(4, 3))
+    m = r["methods"]
+    assert m["robust_scale_spatial"]["outage_coverage"] == 0.0      # per frame: no memory
+    for n in names[2:]:                                              # they keep the memory
+        assert m[n]["outage_coverage"] > 0.9, n
+        assert m[n]["abs_rel"] != m["ride"]["abs_rel"], n            # and change the temporal input
