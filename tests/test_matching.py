@@ -102,7 +102,8 @@ class TestMatcherConfig:
     @pytest.mark.parametrize("kw", [dict(max_keypoints=0), dict(resize_max_px=16), dict(sift_ratio=0.0),
                                     dict(orb_ratio=1.5), dict(xfeat_top_k=4), dict(xfeat_detection_threshold=1.0),
                                     dict(xfeat_min_cossim=1.0), dict(lighterglue_min_score=-0.1),
-                                    dict(torch_threads=0), dict(lk_window_px=10), dict(lk_max_shift_px=0.0)])
+                                    dict(torch_threads=0), dict(onnx_threads=0), dict(onnx_threads=1.5),
+                                    dict(lk_window_px=10), dict(lk_max_shift_px=0.0)])
     def test_rejects_bad_values(self, kw):
         with pytest.raises(ConfigError, match=next(iter(kw))):
             MatcherConfig(**kw)
@@ -261,7 +262,7 @@ class TestXFeat:
         """The fast detector (cv2.dilate NMS, mask before top-k) against XFeat.detectAndCompute."""
         import torch
 
-        m = matchers["xfeat_mnn"]
+        m = matchers["xfeat_mnn_torch"]
         with torch.inference_mode():
             kp, uv, desc = m._detect(photo, None, (H, W))
             x = torch.from_numpy(np.ascontiguousarray(photo.transpose(2, 0, 1)))[None].float() / 255
@@ -295,6 +296,6 @@ class TestXFeat:
         import torch
 
         before = torch.get_num_threads()
-        m = make_matcher("xfeat_mnn", MatcherConfig(torch_threads=1))
+        m = make_matcher("xfeat_mnn_torch", MatcherConfig(torch_threads=1))
         assert len(m.match(photo, *warped)) > 0
         assert torch.get_num_threads() == before

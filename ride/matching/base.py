@@ -6,8 +6,9 @@ coordinates of the full-resolution images, most confident first. Detection may r
 resolution (``MatcherConfig.resize_max_px``); coordinates are mapped back with
 u = (u' + 0.5) / s − 0.5, the inverse of the resize rule of ARCHITECTURE.md §3.
 
-Torch-backed matchers (XFeat) import torch only in their constructors, so importing this package
-never loads torch (ARCHITECTURE.md §2).
+Torch-backed matchers (``xfeat_lighterglue``, ``xfeat_mnn_torch``) import torch only in their
+constructors, so importing this package never loads torch (ARCHITECTURE.md §2); the default
+``xfeat_mnn`` runs on onnxruntime and never loads it.
 """
 
 from __future__ import annotations
@@ -72,6 +73,8 @@ class MatcherConfig:
     xfeat_min_cossim: float = 0.82         # XFeat MNN: minimum descriptor cosine similarity (its default)
     lighterglue_min_score: float = 0.1     # LighterGlue match confidence threshold (its default)
     torch_threads: int | None = None       # intra-op threads during a torch matcher's call; None = leave torch's
+    onnx_threads: int | None = None        # intra-op threads of an onnxruntime matcher's session (xfeat_mnn);
+                                           # None = onnxruntime's default (one per physical core)
     refine_lk: bool = True                 # refine render points to sub-pixel by Lucas–Kanade on the query patch
     lk_window_px: int = 11                 # LK window side (odd), full-resolution px
     lk_max_shift_px: float = 4.0           # a refinement that fails or moves the render point farther drops the match
@@ -97,6 +100,9 @@ class MatcherConfig:
             raise ConfigError(f"matcher.lighterglue_min_score must be in [0, 1), got {self.lighterglue_min_score}")
         if self.torch_threads is not None and not 1 <= self.torch_threads <= 256:
             raise ConfigError(f"matcher.torch_threads must be None or in [1, 256], got {self.torch_threads}")
+        n = self.onnx_threads
+        if n is not None and (not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= 256):
+            raise ConfigError(f"matcher.onnx_threads must be None or an int in [1, 256], got {self.onnx_threads!r}")
         if self.lk_window_px % 2 != 1 or not 5 <= self.lk_window_px <= 51:
             raise ConfigError(f"matcher.lk_window_px must be odd and in [5, 51], got {self.lk_window_px}")
         if not 0 < self.lk_max_shift_px <= 32:
@@ -104,9 +110,12 @@ class MatcherConfig:
 
 
 # name → (module, class); imported on demand so that "sift" never touches the XFeat module.
+# xfeat_mnn runs on onnxruntime (no torch); xfeat_mnn_torch is the same matcher in torch, its
+# parity reference (tests/test_xfeat_onnx.py).
 _REGISTRY: dict[str, tuple[str, str]] = {
     "xfeat_lighterglue": ("ride.matching.xfeat", "XFeatLighterGlueMatcher"),
-    "xfeat_mnn": ("ride.matching.xfeat", "XFeatMNNMatcher"),
+    "xfeat_mnn": ("ride.matching.xfeat_onnx", "XFeatMNNOnnxMatcher"),
+    "xfeat_mnn_torch": ("ride.matching.xfeat", "XFeatMNNMatcher"),
     "sift": ("ride.matching.opencv", "SiftMatcher"),
     "orb": ("ride.matching.opencv", "OrbMatcher"),
 }
