@@ -207,7 +207,23 @@ def _cmd_export_prior(a: argparse.Namespace) -> int:
 def _cmd_demo(a: argparse.Namespace) -> int:
     from ride.demo import run_demo
 
-    return run_demo(Path(a.out), n_frames=a.frames, seed=a.seed)
+    return run_demo(Path(a.out), n_frames=a.frames, seed=a.seed, prior=a.prior)
+
+
+def _cmd_bench_pipeline(a: argparse.Namespace) -> int:
+    from ride.bench import environment
+    from ride.bench_pipeline import bench_pipeline, format_pipeline_table
+    from ride.ply import read_ply
+    from ride.sequence import Sequence
+
+    from ride.matching import DEFAULT_MATCHER
+
+    seq = Sequence(a.seq)
+    frames = list(range(0, len(seq), a.every))[: a.frames]
+    res = bench_pipeline(seq, read_ply(a.map), prior=a.prior, matcher=a.matcher or DEFAULT_MATCHER, frames=frames,
+                         warmup=a.warmup, threads=a.threads)
+    res.update({"seq": a.seq, "map": a.map, "environment": environment()})
+    return _emit(format_pipeline_table(res), res, a.json)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -262,6 +278,19 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--quick", action="store_true", help="one small case (smoke run)")
     br.add_argument("--json")
     br.set_defaults(fn=_cmd_bench_render)
+    bp = bn.add_parser("pipeline", help="the streaming runtime per frame: stages, cold start, memory")
+    bp.add_argument("seq", help="a TUM-layout sequence with poses and depth")
+    bp.add_argument("--map", required=True)
+    bp.add_argument("--prior", default="map", help="onnx:PATH | map | simulated[:SEED]")
+    bp.add_argument("--matcher", default=None, help="default: the runtime's default matcher")
+    bp.add_argument("--frames", type=int, default=40)
+    bp.add_argument("--every", type=int, default=1)
+    bp.add_argument("--warmup", type=int, default=3)
+    bp.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    bp.add_argument("--json")
+    bp.set_defaults(fn=_cmd_bench_pipeline)
+    # Listed for --help; main() hands "ride bench calibrator ..." to export.bench (torch) before parsing.
+    bn.add_parser("calibrator", help="calibrator step: torch vs onnxruntime in one run (needs '.[export]')")
 
     rl = sub.add_parser("reloc", help="relocalization front end").add_subparsers(dest="reloc_cmd", required=True)
     re_ = rl.add_parser("eval", help="relocalize a sequence from noisy coarse poses, per matcher")
@@ -322,11 +351,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fixed network input, px, multiples of 14 (default 518 518)")
     xp.add_argument("--opset", type=int, help="ONNX opset (default 18)")
     xp.set_defaults(fn=_cmd_export_prior)
+    # Listed for --help; main() hands these to export/ (torch) before parsing.
+    xs.add_parser("calibrator", help="ride export --checkpoint CKPT --out DIR: the calibrator → ONNX + manifest")
+    xs.add_parser("xfeat", help="the XFeat backbone → ONNX (the default matcher's network)")
 
     d = sub.add_parser("demo", help="the main job on an embedded default (nothing to download)")
     d.add_argument("--out", default="out/demo")
     d.add_argument("--frames", type=int, default=60)
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--prior", default="map", help="onnx:PATH | map | simulated[:SEED]")
     d.set_defaults(fn=_cmd_demo)
     return p
 
@@ -335,6 +368,16 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["train"]:
         return _train(argv[1:])
+    # torch-side commands (export/, ARCHITECTURE.md §2) are imported only when they run
+    if argv[:1] == ["export"] and argv[1:2] not in (["prior"], ["-h"], ["--help"], []):
+        if argv[1:2] == ["xfeat"]:
+            from export.xfeat import main as export_xfeat
+            return export_xfeat(argv[2:])
+        from export.calibrator import main as export_calibrator
+        return export_calibrator(argv[2:] if argv[1:2] == ["calibrator"] else argv[1:])
+    if argv[:2] == ["bench", "calibrator"]:
+        from export.bench import main as bench_calibrator
+        return bench_calibrator(argv[2:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
