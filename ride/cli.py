@@ -355,6 +355,10 @@ def build_parser() -> argparse.ArgumentParser:
     xs.add_parser("calibrator", help="ride export --checkpoint CKPT --out DIR: the calibrator → ONNX + manifest")
     xs.add_parser("xfeat", help="the XFeat backbone → ONNX (the default matcher's network)")
 
+    # Listed for --help; main() hands these to service.main before parsing (needs pip install '.[serve]').
+    sub.add_parser("serve", help="the gRPC service: ride serve --map NAME=PATH.ply --prior SPEC --grpc-port N")
+    sub.add_parser("replay", help="stream a TUM sequence to a server: ride replay SEQ --server ADDR --map NAME")
+
     d = sub.add_parser("demo", help="the main job on an embedded default (nothing to download)")
     d.add_argument("--out", default="out/demo")
     d.add_argument("--frames", type=int, default=60)
@@ -375,6 +379,9 @@ def main(argv: list[str] | None = None) -> int:
             return export_xfeat(argv[2:])
         from export.calibrator import main as export_calibrator
         return export_calibrator(argv[2:] if argv[1:2] == ["calibrator"] else argv[1:])
+    if argv[:1] in (["serve"], ["replay"]):   # service/ (grpc), imported only when it runs
+        from service.main import replay_main, serve_main
+        return (serve_main if argv[0] == "serve" else replay_main)(argv[1:])
     if argv[:2] == ["bench", "calibrator"]:
         from export.bench import main as bench_calibrator
         return bench_calibrator(argv[2:])

@@ -1,0 +1,1 @@
+"""RIDE serving: sessions and their limits, the gRPC server, the client SDK (no torch)."""

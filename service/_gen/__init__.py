@@ -1,0 +1,1 @@
+"""Generated from proto/ by service/gen_proto.py; do not edit."""

@@ -1,0 +1,120 @@
+"""Python client of ``ride.v1.Ride``: numpy in, numpy out.
+
+    client = RideClient("localhost:50051")
+    info = client.create_session("room", K, 640, 480)
+    for res in client.stream_frames(info.session_id, frames):   # frames: iterable of QueryFrame
+        res.T_cw, res.depth, res.valid                            # [4, 4], [H, W] float32 m, [H, W] bool
+
+Failures raise ``RemoteError`` with the gRPC status name and, for RESOURCE_EXHAUSTED, the
+server's ``retry_after_ms`` hint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+
+import grpc
+import numpy as np
+
+from ride.errors import RideError
+from ride.pipeline import QueryFrame
+from service._gen import ride_pb2 as pb
+from service._gen import ride_pb2_grpc as pb_grpc
+from service.sessions import MapInfo, SessionInfo, SessionOptions, Snapshot
+from service.wire import (RemoteResult, camera_from_K, frame_to_proto, info_from_proto, options_to_proto,
+                          result_from_proto)
+
+DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
+
+
+class RemoteError(RideError):
+    """A call the server answered with a non-OK status."""
+
+    def __init__(self, code: str, details: str, retry_after_ms: int | None = None):
+        super().__init__(f"{code}: {details}" + (f" (retry after {retry_after_ms} ms)" if retry_after_ms else ""))
+        self.code = code              # grpc.StatusCode name, e.g. "RESOURCE_EXHAUSTED"
+        self.details = details
+        self.retry_after_ms = retry_after_ms
+
+
+def _remote_error(e: grpc.RpcError) -> RemoteError:
+    trailing = dict(e.trailing_metadata() or ())
+    retry = trailing.get("retry-after-ms")
+    return RemoteError(e.code().name, e.details() or "", None if retry is None else int(retry))
+
+
+class RideClient:
+    """One channel to a RIDE server; ``timeout_s`` bounds every unary call (None = no deadline)."""
+
+    def __init__(self, address: str, *, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+                 timeout_s: float | None = 60.0):
+        self.channel = grpc.insecure_channel(address, options=[("grpc.max_receive_message_length", max_message_bytes),
+                                                               ("grpc.max_send_message_length", max_message_bytes)])
+        self.stub = pb_grpc.RideStub(self.channel)
+        self.timeout_s = timeout_s
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self) -> RideClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _call(self, method: str, request):
+        try:
+            return getattr(self.stub, method)(request, timeout=self.timeout_s)
+        except grpc.RpcError as e:
+            raise _remote_error(e) from None
+
+    def wait_ready(self, timeout_s: float = 30.0) -> None:
+        """Block until the channel connects (the server answers once its runtime is warm)."""
+        grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
+
+    def list_maps(self) -> list[MapInfo]:
+        return [MapInfo(m.map_id, m.n_gaussians, tuple(m.bounds_min), tuple(m.bounds_max))
+                for m in self._call("ListMaps", pb.ListMapsRequest()).maps]
+
+    def create_session(self, map_id: str, K: np.ndarray, width: int, height: int, *,
+                       options: SessionOptions = SessionOptions()) -> SessionInfo:
+        """A new route; ``K`` [3, 3] px for width×height frames."""
+        req = pb.CreateSessionRequest(map_id=map_id, camera=camera_from_K(np.asarray(K, np.float64), width, height),
+                                      options=options_to_proto(options))
+        return info_from_proto(self._call("CreateSession", req))
+
+    def get_session(self, session_id: str) -> SessionInfo:
+        return info_from_proto(self._call("GetSession", pb.GetSessionRequest(session_id=session_id)))
+
+    def close_session(self, session_id: str) -> SessionInfo:
+        return info_from_proto(self._call("CloseSession", pb.CloseSessionRequest(session_id=session_id)))
+
+    def process_frame(self, session_id: str, frame: QueryFrame, *, image_format: str = "raw") -> RemoteResult:
+        """One frame; ``image_format`` "raw" | "png" | "jpeg" is how the image travels."""
+        return result_from_proto(self._call("ProcessFrame", frame_to_proto(session_id, frame, image_format)))
+
+    def stream_frames(self, session_id: str, frames: Iterable[QueryFrame], *, image_format: str = "raw",
+                      ) -> Iterator[RemoteResult]:
+        """Stream ``frames`` and yield their results in order (fewer under DROP_STALE: see
+        ``dropped_before``). Closing the iterator early cancels the stream."""
+        call = self.stub.StreamFrames(frame_to_proto(session_id, f, image_format) for f in frames)
+        try:
+            for msg in call:
+                yield result_from_proto(msg)
+        except grpc.RpcError as e:
+            raise _remote_error(e) from None
+        finally:
+            call.cancel()   # no-op after a normal end; stops the server's work when the caller stops early
+
+    def snapshot(self, session_id: str) -> Snapshot:
+        m = self._call("SnapshotSession", pb.SnapshotSessionRequest(session_id=session_id))
+        return Snapshot(m.session_id, m.frames_processed, m.last_timestamp_ns or None, m.state)
+
+    def resume(self, session_id: str | None = None, *, state: bytes | None = None,
+               options: SessionOptions = SessionOptions()) -> SessionInfo:
+        """Attach a live session by id, or start a new one from ``state`` (snapshot bytes)."""
+        if (session_id is None) == (state is None):
+            raise ValueError("resume needs exactly one of session_id and state")
+        req = (pb.ResumeSessionRequest(session_id=session_id) if state is None
+               else pb.ResumeSessionRequest(state=state, options=options_to_proto(options)))
+        return info_from_proto(self._call("ResumeSession", req))

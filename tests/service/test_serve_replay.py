@@ -1,0 +1,56 @@
+"""``ride serve`` (service.main.serve_main) as a real subprocess and ``ride replay`` against it."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from ride.errors import ConfigError
+from service.main import parse_maps, replay_main
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_serve_then_replay_reports_accuracy(seq, tmp_path, capsys):
+    code = textwrap.dedent(f"""
+        import sys
+        from service.main import serve_main
+        sys.exit(serve_main(["--map", "room={Path(seq.root) / 'map.ply'}", "--prior", "map", "--grpc-port", "0",
+                             "--threads", "1", "--max-sessions", "2", "--idle-timeout", "60"]))
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        line = proc.stdout.readline()
+        m = re.search(r"on 127\.0\.0\.1:(\d+) \(gRPC, health SERVING\)", line)
+        assert m, (line, proc.stderr.read() if proc.poll() is not None else "")
+        out = tmp_path / "replay.json"
+        assert replay_main([str(seq.root), "--server", f"127.0.0.1:{m.group(1)}", "--map", "room", "--every", "2",
+                            "--json", str(out), "--quiet", "--image-format", "png"]) == 0
+        printed = capsys.readouterr().out
+        assert "replayed 4 of 4 frames (0 dropped)" in printed and "AbsRel" in printed
+        rec = json.loads(out.read_text())
+        s = rec["summary"]
+        assert s["frames"] == 4 and s["reloc_success"] >= 0.75
+        assert s["t_err_cm_median"] < 5.0 and s["abs_rel"] < 0.1   # refined below the 5 cm coarse error; metric depth
+        assert [r["index"] for r in rec["records"]] == [0, 2, 4, 6]
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+
+
+def test_bad_map_arguments_name_the_problem(tmp_path):
+    with pytest.raises(ConfigError, match="NAME=PATH.ply"):
+        parse_maps(["room"])
+    (tmp_path / "a.ply").write_bytes(b"")
+    with pytest.raises(ConfigError, match="given twice"):
+        parse_maps([f"a={tmp_path / 'a.ply'}", f"a={tmp_path / 'a.ply'}"])
+    with pytest.raises(ConfigError, match="is not a file"):
+        parse_maps([f"b={tmp_path / 'missing.ply'}"])

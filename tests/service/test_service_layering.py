@@ -1,0 +1,33 @@
+"""ARCHITECTURE.md §2: service/ imports ride, grpc (and later fastapi) — never torch, models or export."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+FORBIDDEN = {"torch", "torchvision", "models", "export"}
+
+
+def _imports(path: Path) -> set[str]:
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            names.update(a.name.split(".")[0] for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_service_sources_import_nothing_forbidden():
+    files = sorted((REPO / "service").rglob("*.py"))
+    assert len(files) >= 8
+    bad = {str(f.relative_to(REPO)): sorted(_imports(f) & FORBIDDEN) for f in files}
+    assert {k: v for k, v in bad.items() if v} == {}
+
+
+def test_importing_the_service_loads_no_torch():
+    mods = ["service.sessions", "service.grpc_server", "service.client", "service.main", "service.gen_proto"]
+    code = "import importlib, sys\n" + "".join(f"importlib.import_module({m!r})\n" for m in mods)
+    code += "bad = [m for m in sys.modules if m.split('.')[0] in %r]\nassert not bad, bad\n" % (FORBIDDEN,)
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=300)

@@ -1,0 +1,217 @@
+"""service.sessions.SessionManager on a real Runtime: order, limits, drop policy, eviction,
+ownership, close, detach/resume — without any transport."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from ride.errors import InvalidInputError
+from service.codec import DepthEncoding
+from service.errors import (FrameDroppedError, MapNotFoundError, QueueFullError, SessionClosedError,
+                            SessionDetachedError, SessionNotFoundError, TooManySessionsError)
+from service.sessions import FramePolicy, SessionManager, SessionOptions, SessionStatus
+
+
+def _create(m, seq, **kw):
+    cam = seq.camera
+    return m.create("room", cam.K, cam.width, cam.height, **kw).session_id
+
+
+def _in_thread(fn, *args, **kw):
+    """Run fn in a thread; returns (thread, box) where box gets 'result' or 'error'."""
+    box: dict = {}
+
+    def run():
+        try:
+            box["result"] = fn(*args, **kw)
+        except Exception as e:
+            box["error"] = e
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t, box
+
+
+def test_process_matches_direct_steps_in_order(runtime, seq, frames, reference, same):
+    m = SessionManager(runtime)
+    sid = _create(m, seq)
+    for f, ref in zip(frames[:4], reference):
+        out = m.process(sid, f)
+        assert out.dropped_before == 0
+        same(out.result, ref)
+    info = m.get(sid)
+    assert info.frames_processed == 4 and info.last_timestamp_ns == frames[3].timestamp_ns
+    assert info.status is SessionStatus.ACTIVE and info.queued_frames == 0 and info.state_bytes > 0
+
+
+def test_session_cap_gives_retry_hint_until_the_first_idle_eviction(runtime, seq, clock):
+    m = SessionManager(runtime, max_sessions=2, idle_timeout_s=60, clock=clock)
+    _create(m, seq)
+    clock.t += 10
+    _create(m, seq)
+    with pytest.raises(TooManySessionsError, match="max_sessions=2") as e:
+        _create(m, seq)
+    assert e.value.retry_after_s == pytest.approx(50.0)   # the first session is evicted 60 s after its use
+    clock.t += 51
+    _create(m, seq)   # the first one was evicted to make room
+    assert len(m) == 2
+
+
+def test_queue_cap_raises_and_the_queued_frames_still_run(gated, seq, frames, reference, same):
+    m = SessionManager(gated, max_queued_frames=1)
+    sid = _create(m, seq)
+    gated.gate.clear()
+    t1, b1 = _in_thread(m.process, sid, frames[0])
+    gated.wait_entered(1)
+    t2, b2 = _in_thread(m.process, sid, frames[1])
+    while m.get(sid).queued_frames < 1:
+        time.sleep(0.01)
+    with pytest.raises(QueueFullError, match="max_queued_frames=1") as e:
+        m.process(sid, frames[2])
+    assert e.value.retry_after_s >= 0
+    gated.gate.set()
+    t1.join(30), t2.join(30)
+    same(b1["result"].result, reference[0])
+    same(b2["result"].result, reference[1])
+
+
+def test_drop_stale_drops_queued_frames_and_reports_them(gated, seq, frames):
+    m = SessionManager(gated, max_queued_frames=1)
+    sid = _create(m, seq, options=SessionOptions(FramePolicy.DROP_STALE, DepthEncoding.FLOAT32_M))
+    gated.gate.clear()
+    t0, b0 = _in_thread(m.process, sid, frames[0])
+    gated.wait_entered(1)
+    t1, b1 = _in_thread(m.process, sid, frames[1])
+    while m.get(sid).queued_frames < 1:
+        time.sleep(0.01)
+    t2, b2 = _in_thread(m.process, sid, frames[2])   # drops frame 1, never over the queue cap
+    t1.join(30)
+    assert isinstance(b1["error"], FrameDroppedError) and "DROP_STALE" in str(b1["error"])
+    gated.gate.set()
+    t0.join(30), t2.join(30)
+    assert b0["result"].dropped_before == 0
+    assert b2["result"].dropped_before == 1 and b2["result"].result.index == 1
+    info = m.get(sid)
+    assert info.frames_dropped == 1 and info.frames_processed == 2
+
+
+def test_idle_sessions_are_evicted_by_sweep_and_on_access(runtime, seq, frames, clock):
+    m = SessionManager(runtime, idle_timeout_s=30, clock=clock)
+    a, b = _create(m, seq), _create(m, seq)
+    clock.t += 20
+    m.process(b, frames[0])             # b is used, a is not
+    clock.t += 15
+    assert m.sweep() == [a]
+    with pytest.raises(SessionNotFoundError, match="evicted after 30 s idle"):
+        m.get(a)
+    clock.t += 31                       # b: no sweep ran, the access finds it expired
+    with pytest.raises(SessionNotFoundError, match="evicted"):
+        m.process(b, frames[1])
+    assert len(m) == 0
+
+
+def test_sweeper_thread_evicts_on_its_own(runtime, seq):
+    with SessionManager(runtime, idle_timeout_s=0.2, sweep_interval_s=0.05) as m:
+        _create(m, seq)
+        deadline = time.monotonic() + 10
+        while len(m) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(m) == 0
+
+
+def test_other_owner_and_unknown_ids_are_not_found(runtime, seq):
+    m = SessionManager(runtime)
+    sid = _create(m, seq, owner="key-a")
+    assert m.get(sid, owner="key-a").session_id == sid
+    for owner in ("key-b", None):
+        with pytest.raises(SessionNotFoundError, match="unknown session"):
+            m.get(sid, owner=owner)
+        with pytest.raises(SessionNotFoundError, match="unknown session"):
+            m.close(sid, owner=owner)
+    with pytest.raises(MapNotFoundError, match="unknown map 'nope'"):
+        m.create("nope", seq.camera.K, 160, 120)
+
+
+def test_closed_session_rejects_frames_and_is_remembered(runtime, seq, frames):
+    m = SessionManager(runtime)
+    sid = _create(m, seq)
+    m.process(sid, frames[0])
+    assert m.close(sid).status is SessionStatus.CLOSED
+    with pytest.raises(SessionClosedError, match="was closed"):
+        m.process(sid, frames[1])
+    assert len(m) == 0
+
+
+def test_invalid_frame_leaves_the_session_unharmed(runtime, seq, frames, reference, same):
+    m = SessionManager(runtime)
+    sid = _create(m, seq)
+    m.process(sid, frames[0])
+    with pytest.raises(InvalidInputError, match="does not increase"):
+        m.process(sid, frames[0])
+    same(m.process(sid, frames[1]).result, reference[1])
+
+
+def test_stream_detach_discards_queued_frames_and_resume_continues(gated, seq, frames, reference, same):
+    m = SessionManager(gated, max_queued_frames=4)
+    sid = _create(m, seq)
+    stream = m.open_stream(sid)
+    assert stream.submit(frames[0])
+    same(next(stream).result, reference[0])
+    gated.gate.clear()
+    for f in frames[1:4]:
+        assert stream.submit(f)
+    t, box = _in_thread(next, stream)           # frame 1 runs (held at the gate), 2 and 3 wait
+    gated.wait_entered(2)
+    assert stream.close(detach=True) == 2       # the client went away
+    gated.gate.set()
+    t.join(30)
+    same(box["result"].result, reference[1])    # the step in flight completes
+    info = m.get(sid)
+    assert info.status is SessionStatus.DETACHED and info.queued_frames == 0 and info.frames_processed == 2
+    assert gated.entered == 2                   # nothing of the discarded frames ran
+    with pytest.raises(SessionDetachedError, match="ResumeSession"):
+        m.process(sid, frames[2])
+    assert m.resume(sid).status is SessionStatus.ACTIVE
+    same(m.process(sid, frames[2]).result, reference[2])
+
+
+def test_snapshot_resume_from_bytes_continues_identically(runtime, seq, frames, reference, same):
+    m = SessionManager(runtime)
+    sid = _create(m, seq)
+    for f in frames[:3]:
+        m.process(sid, f)
+    snap = m.snapshot(sid)
+    m.close(sid)
+    assert snap.frames_processed == 3 and snap.last_timestamp_ns == frames[2].timestamp_ns
+    new = m.resume_from_bytes(snap.state)
+    assert new.session_id != sid and new.frames_processed == 3
+    for f, ref in zip(frames[3:5], reference[3:5]):
+        same(m.process(new.session_id, f).result, ref)
+    with pytest.raises(InvalidInputError, match="cannot be decoded"):
+        m.resume_from_bytes(b"garbage")
+
+
+def test_stream_waits_for_room_instead_of_failing(gated, seq, frames, reference, same):
+    m = SessionManager(gated, max_queued_frames=1)
+    sid = _create(m, seq)
+    stream = m.open_stream(sid)
+    assert stream.submit(frames[0])                 # the queue is full now (nothing consumes yet)
+
+    def feed():
+        for f in frames[1:3]:
+            stream.submit(f)
+        stream.end()
+
+    feeder, _ = _in_thread(feed)
+    time.sleep(0.3)
+    assert feeder.is_alive() and m.get(sid).queued_frames == 1   # held back, not rejected
+    outs = list(stream)
+    feeder.join(30)
+    assert [o.result.index for o in outs] == [0, 1, 2]
+    for o, ref in zip(outs, reference):
+        same(o.result, ref)
+    stream.close(detach=False)
+    assert m.get(sid).status is SessionStatus.ACTIVE
