@@ -36,7 +36,7 @@ IMAGE_MULTIPLE = 16   # F³ is at stride 16: H and W must be multiples of it
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class CalibratorConfig:
-    """Sizes of the calibrator's modules (defaults: 42,650 parameters, docs/models.md)."""
+    """Sizes of the calibrator's modules (defaults: 44,639 parameters, docs/models.md)."""
     encoder_channels: tuple[int, int, int] = (G_CHANNELS, 24, 32)  # F¹, F², F³ (g_t = GAP(F¹))
     stem_channels: int = 16
     reliability_hidden: int = 32
