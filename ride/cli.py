@@ -358,8 +358,12 @@ def build_parser() -> argparse.ArgumentParser:
     # Listed for --help; main() hands these to service.main before parsing (needs pip install '.[serve]').
     sub.add_parser("serve", help="the gRPC service: ride serve --map NAME=PATH.ply --prior SPEC --grpc-port N")
     sub.add_parser("replay", help="stream a TUM sequence to a server: ride replay SEQ --server ADDR --map NAME")
+    sub.add_parser("loadtest", help="concurrent streaming sessions: ride loadtest --server ADDR --sessions N --fps F "
+                                    "--duration S [--json P]")
 
-    d = sub.add_parser("demo", help="the main job on an embedded default (nothing to download)")
+    # Without --local, main() hands "ride demo ..." to service.demo (an in-process gRPC server) before parsing.
+    d = sub.add_parser("demo", help="the main job on an embedded default (nothing to download), over gRPC")
+    d.add_argument("--local", action="store_true", help="step the runtime directly, no server")
     d.add_argument("--out", default="out/demo")
     d.add_argument("--frames", type=int, default=60)
     d.add_argument("--seed", type=int, default=0)
@@ -382,6 +386,12 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] in (["serve"], ["replay"]):   # service/ (grpc), imported only when it runs
         from service.main import replay_main, serve_main
         return (serve_main if argv[0] == "serve" else replay_main)(argv[1:])
+    if argv[:1] == ["loadtest"]:
+        from service.loadtest import loadtest_main
+        return loadtest_main(argv[1:])
+    if argv[:1] == ["demo"] and "--local" not in argv[1:]:   # the demo through the gRPC server (service/)
+        from service.demo import demo_main
+        return demo_main(argv[1:])
     if argv[:2] == ["bench", "calibrator"]:
         from export.bench import main as bench_calibrator
         return bench_calibrator(argv[2:])

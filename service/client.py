@@ -5,6 +5,10 @@
     for res in client.stream_frames(info.session_id, frames):   # frames: iterable of QueryFrame
         res.T_cw, res.depth, res.valid                            # [4, 4], [H, W] float32 m, [H, W] bool
 
+With API keys and TLS: ``RideClient(address, api_key="...", root_certificates=pem_bytes)``
+(``root_certificates`` = the PEM of the CA or self-signed certificate to trust; ``tls=True``
+alone trusts the system's roots).
+
 Failures raise ``RemoteError`` with the gRPC status name and, for RESOURCE_EXHAUSTED, the
 server's ``retry_after_ms`` hint.
 """
@@ -20,6 +24,7 @@ from ride.errors import RideError
 from ride.pipeline import QueryFrame
 from service._gen import ride_pb2 as pb
 from service._gen import ride_pb2_grpc as pb_grpc
+from service.auth import API_KEY_HEADER
 from service.sessions import MapInfo, SessionInfo, SessionOptions, Snapshot
 from service.wire import (RemoteResult, camera_from_K, frame_to_proto, info_from_proto, options_to_proto,
                           result_from_proto)
@@ -44,14 +49,26 @@ def _remote_error(e: grpc.RpcError) -> RemoteError:
 
 
 class RideClient:
-    """One channel to a RIDE server; ``timeout_s`` bounds every unary call (None = no deadline)."""
+    """One channel to a RIDE server; ``timeout_s`` bounds every unary call (None = no deadline).
+    ``api_key`` travels as metadata ``x-api-key`` on every call; ``root_certificates`` (PEM
+    bytes) or ``tls=True`` make the channel TLS; ``tls_server_name`` overrides the name the
+    server's certificate is checked against (e.g. an IP address dialled, a DNS name in the cert)."""
 
     def __init__(self, address: str, *, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-                 timeout_s: float | None = 60.0):
-        self.channel = grpc.insecure_channel(address, options=[("grpc.max_receive_message_length", max_message_bytes),
-                                                               ("grpc.max_send_message_length", max_message_bytes)])
+                 timeout_s: float | None = 60.0, api_key: str | None = None,
+                 root_certificates: bytes | None = None, tls: bool = False, tls_server_name: str | None = None):
+        options = [("grpc.max_receive_message_length", max_message_bytes),
+                   ("grpc.max_send_message_length", max_message_bytes)]
+        if tls_server_name:
+            options.append(("grpc.ssl_target_name_override", tls_server_name))
+        if tls or root_certificates is not None:
+            creds = grpc.ssl_channel_credentials(root_certificates=root_certificates)
+            self.channel = grpc.secure_channel(address, creds, options=options)
+        else:
+            self.channel = grpc.insecure_channel(address, options=options)
         self.stub = pb_grpc.RideStub(self.channel)
         self.timeout_s = timeout_s
+        self.metadata = ((API_KEY_HEADER, api_key),) if api_key else None
 
     def close(self) -> None:
         self.channel.close()
@@ -64,7 +81,7 @@ class RideClient:
 
     def _call(self, method: str, request):
         try:
-            return getattr(self.stub, method)(request, timeout=self.timeout_s)
+            return getattr(self.stub, method)(request, timeout=self.timeout_s, metadata=self.metadata)
         except grpc.RpcError as e:
             raise _remote_error(e) from None
 
@@ -97,7 +114,8 @@ class RideClient:
                       ) -> Iterator[RemoteResult]:
         """Stream ``frames`` and yield their results in order (fewer under DROP_STALE: see
         ``dropped_before``). Closing the iterator early cancels the stream."""
-        call = self.stub.StreamFrames(frame_to_proto(session_id, f, image_format) for f in frames)
+        call = self.stub.StreamFrames((frame_to_proto(session_id, f, image_format) for f in frames),
+                                      metadata=self.metadata)
         try:
             for msg in call:
                 yield result_from_proto(msg)
@@ -109,6 +127,13 @@ class RideClient:
     def snapshot(self, session_id: str) -> Snapshot:
         m = self._call("SnapshotSession", pb.SnapshotSessionRequest(session_id=session_id))
         return Snapshot(m.session_id, m.frames_processed, m.last_timestamp_ns or None, m.state)
+
+    def server_stats(self) -> dict:
+        """The server's memory and load (``GetServerStats``): rss_bytes, peak_rss_bytes,
+        sessions_live, max_sessions, uptime_s."""
+        m = self._call("GetServerStats", pb.GetServerStatsRequest())
+        return {"rss_bytes": m.rss_bytes, "peak_rss_bytes": m.peak_rss_bytes, "sessions_live": m.sessions_live,
+                "max_sessions": m.max_sessions, "uptime_s": m.uptime_s}
 
     def resume(self, session_id: str | None = None, *, state: bytes | None = None,
                options: SessionOptions = SessionOptions()) -> SessionInfo:

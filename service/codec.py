@@ -6,6 +6,7 @@ the frame itself is then checked by the runtime's one validation layer (``ride.p
 from __future__ import annotations
 
 import enum
+import struct
 from collections.abc import Sequence
 
 import cv2
@@ -14,6 +15,49 @@ import numpy as np
 from ride.errors import InvalidInputError
 
 UINT16_MAX_MM = 65535
+# Frames (and sessions) wider or taller than this are refused before anything is allocated: a
+# 30 kB PNG can claim 30000x30000 px (2.7 GB decoded). 8192 px covers 4K and 8K-wide cameras.
+MAX_FRAME_SIDE_PX = 8192
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start-of-frame markers (not DHT/JPG/DAC)
+
+
+def check_frame_size(width: int, height: int, name: str = "frame") -> None:
+    """InvalidInputError unless 0 < width, height <= MAX_FRAME_SIDE_PX."""
+    if not (0 < width <= MAX_FRAME_SIDE_PX and 0 < height <= MAX_FRAME_SIDE_PX):
+        raise InvalidInputError(f"{name} is {width}x{height} px; each side must be 1..{MAX_FRAME_SIDE_PX}")
+
+
+def image_header_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR or a JPEG's start-of-frame header, without decoding;
+    None when ``data`` is neither (or the header is cut off)."""
+    if data[:8] == PNG_SIGNATURE:
+        if len(data) >= 24 and data[12:16] == b"IHDR":
+            return struct.unpack(">II", data[16:24])
+        return None
+    if data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:          # fill byte
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:   # no length field
+            i += 2
+            continue
+        (seg_len,) = struct.unpack(">H", data[i + 2:i + 4])
+        if marker in JPEG_SOF:
+            if i + 9 > len(data):
+                return None
+            h, w = struct.unpack(">HH", data[i + 5:i + 9])
+            return w, h
+        if seg_len < 2:
+            return None
+        i += 2 + seg_len
+    return None
 
 
 class DepthEncoding(str, enum.Enum):
@@ -25,6 +69,10 @@ def decode_image(data: bytes) -> np.ndarray:
     """A JPEG or PNG file → uint8 [H, W, 3] RGB (alpha dropped, grey expanded, 16-bit rejected)."""
     if not data:
         raise InvalidInputError("image bytes are empty")
+    size = image_header_size(data)
+    if size is None:
+        raise InvalidInputError(f"image bytes ({len(data)} B, starting {data[:8].hex()}) are not a decodable JPEG/PNG")
+    check_frame_size(*size, name="encoded image")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InvalidInputError(f"image bytes ({len(data)} B, starting {data[:8].hex()}) are not a decodable JPEG/PNG")

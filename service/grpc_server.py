@@ -5,6 +5,11 @@ Readiness: the server listens at once with health NOT_SERVING (Ride calls answer
 loads the runtime, runs one warm-up step on a dummy frame (first ONNX runs allocate; the first
 real frame should not pay for it), then sets SERVING. ``serve`` returns once it is SERVING.
 
+Requests are parsed here, not by gRPC (``add_servicer``): bytes that are not the request message
+get INVALID_ARGUMENT naming the message, like any other bad input. (gRPC's own parse failure is
+INTERNAL, and in grpcio 1.86 a stream whose first message fails to parse while more follow is
+never finished, so that ``server.stop`` hangs: tests/service/test_grpc_fuzz.py.)
+
 Streams: a reader thread decodes incoming frames into the session's queue while the handler
 answers them in order; when the client goes away (the RPC's termination callback fires before
 every frame was answered) its queued frames are discarded and the session is DETACHED.
@@ -24,15 +29,19 @@ from dataclasses import dataclass
 
 import grpc
 import numpy as np
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from ride.bench_pipeline import rss_bytes
 from ride.errors import ConfigError, InvalidInputError, RideError
 from ride.geometry import make_K
 from ride.pipeline import QueryFrame, Runtime
 from service._gen import ride_pb2 as pb
 from service._gen import ride_pb2_grpc as pb_grpc
+from service.auth import ApiKeyInterceptor, ApiKeys, owner_of_for, server_credentials
 from service.errors import INTERNAL, NotReadyError, ResourceExhaustedError, status_of
+from service.metrics import default_metrics, observe_error, observe_frame
 from service.sessions import FrameStream, SessionManager
 from service.wire import (camera_to_K, frame_from_proto, info_to_proto, map_to_proto, options_from_proto,
                           outcome_to_proto)
@@ -55,8 +64,15 @@ class ServerSettings:
     max_workers: int = 32           # handler threads: each open stream holds one for its lifetime
     keepalive_time_s: float = 30.0  # server pings an idle connection; a dead client's stream ends
     warmup: bool = True
+    api_keys: tuple[str, ...] = ()     # empty: no keys; else x-api-key must be one of them (service/auth.py)
+    tls_cert_file: str | None = None   # PEM chain; with tls_key_file the port is TLS, else plaintext
+    tls_key_file: str | None = None
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "api_keys", tuple(self.api_keys))
+        ApiKeys(self.api_keys)   # ConfigError for a malformed key
+        if (self.tls_cert_file is None) != (self.tls_key_file is None):
+            raise ConfigError("server settings tls_cert_file and tls_key_file go together (got one of them)")
         for name in ("max_sessions", "max_queued_frames", "max_message_bytes", "max_workers"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"server setting {name} must be >= 1, got {getattr(self, name)}")
@@ -68,6 +84,7 @@ class ServerSettings:
 def _abort(context: grpc.ServicerContext, error: BaseException) -> None:
     """Answer ``error`` with its STATUS_TABLE code; RESOURCE_EXHAUSTED carries ``retry-after-ms``."""
     st = status_of(error)
+    observe_error(error, transport="grpc")
     if isinstance(error, ResourceExhaustedError):
         context.set_trailing_metadata((("retry-after-ms", str(math.ceil(error.retry_after_s * 1000))),))
     message = str(error)
@@ -93,6 +110,7 @@ class RideServicer(pb_grpc.RideServicer):
     def __init__(self, owner_of: Callable[[grpc.ServicerContext], str | None] = lambda context: None):
         self.manager: SessionManager | None = None   # set once the runtime is loaded and warm
         self.owner_of = owner_of
+        self.ready_at: float | None = None            # time.monotonic() when the manager was set
 
     def manager_or_unavailable(self) -> SessionManager:
         if self.manager is None:
@@ -120,7 +138,9 @@ class RideServicer(pb_grpc.RideServicer):
 
     @_unary
     def ProcessFrame(self, m: SessionManager, req: pb.Frame, owner: str | None) -> pb.FrameResult:
-        return outcome_to_proto(m.process(req.session_id, frame_from_proto(req), owner=owner))
+        outcome = m.process(req.session_id, frame_from_proto(req), owner=owner)
+        observe_frame(outcome.result, transport="grpc", dropped_before=outcome.dropped_before)
+        return outcome_to_proto(outcome)
 
     @_unary
     def SnapshotSession(self, m: SessionManager, req: pb.SnapshotSessionRequest, owner: str | None,
@@ -138,6 +158,12 @@ class RideServicer(pb_grpc.RideServicer):
             return info_to_proto(m.resume_from_bytes(req.state, options=options_from_proto(req.options), owner=owner))
         raise InvalidInputError("ResumeSession needs session_id or state")
 
+    @_unary
+    def GetServerStats(self, m: SessionManager, req: pb.GetServerStatsRequest, owner: str | None,
+                       ) -> pb.ServerStats:
+        return pb.ServerStats(rss_bytes=rss_bytes(), peak_rss_bytes=peak_rss_bytes(), sessions_live=len(m),
+                              max_sessions=m.max_sessions, uptime_s=time.monotonic() - (self.ready_at or 0.0))
+
     def StreamFrames(self, request_iterator: Iterator[pb.Frame], context: grpc.ServicerContext,
                      ) -> Iterator[pb.FrameResult]:
         try:
@@ -154,12 +180,51 @@ class RideServicer(pb_grpc.RideServicer):
                          name=f"ride-stream-{stream.session_id}", daemon=True).start()
         try:
             for outcome in stream:
+                observe_frame(outcome.result, transport="grpc", dropped_before=outcome.dropped_before)
                 yield outcome_to_proto(outcome)
         except Exception as e:
             answered_all.set()   # the server ends this stream with a status; not a disconnect
             stream.close(detach=False)
             _abort(context, e)
         answered_all.set()
+
+
+def _parse(request_cls, data: bytes):
+    try:
+        return request_cls.FromString(data)
+    except (DecodeError, RuntimeWarning, ValueError) as e:
+        raise InvalidInputError(f"request is not a valid {request_cls.DESCRIPTOR.full_name} "
+                                f"({len(data)} B): {type(e).__name__}") from None
+
+
+def _parse_each(request_cls, requests: Iterator[bytes]) -> Iterator:
+    for data in requests:
+        yield _parse(request_cls, data)
+
+
+def add_servicer(servicer: RideServicer, server: grpc.Server) -> None:
+    """Register ``ride.v1.Ride`` like the generated ``add_RideServicer_to_server``, but with the
+    requests parsed inside the handler (a parse failure is INVALID_ARGUMENT, see the docstring)."""
+    handlers = {}
+    for m in pb.DESCRIPTOR.services_by_name["Ride"].methods:
+        request_cls, fn = getattr(pb, m.input_type.name), getattr(servicer, m.name)
+        if m.client_streaming and m.server_streaming:
+            handlers[m.name] = grpc.stream_stream_rpc_method_handler(
+                lambda it, ctx, fn=fn, cls=request_cls: fn(_parse_each(cls, it), ctx),
+                request_deserializer=None, response_serializer=lambda msg: msg.SerializeToString())
+        elif not m.client_streaming and not m.server_streaming:
+            def unary(data, ctx, fn=fn, cls=request_cls):
+                try:
+                    request = _parse(cls, data)
+                except InvalidInputError as e:
+                    _abort(ctx, e)
+                return fn(request, ctx)
+            handlers[m.name] = grpc.unary_unary_rpc_method_handler(
+                unary, request_deserializer=None, response_serializer=lambda msg: msg.SerializeToString())
+        else:   # the contract has none; a new kind must be added here on purpose
+            raise NotImplementedError(f"ride.v1.Ride/{m.name}: only unary and bidirectional RPCs are registered")
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+    server.add_registered_method_handlers(SERVICE_NAME, handlers)
 
 
 def _read_frames(stream: FrameStream, requests: Iterator[pb.Frame]) -> None:
@@ -182,6 +247,18 @@ def _read_frames(stream: FrameStream, requests: Iterator[pb.Frame]) -> None:
         return   # the client went away; the termination callback closes the stream
     except Exception as e:
         stream.fail(e)
+
+
+def peak_rss_bytes() -> int:
+    """High-water mark of this process's resident memory (Linux VmHWM; 0 where unavailable)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
 
 
 @dataclass
@@ -210,22 +287,27 @@ def warm_up(runtime: Runtime) -> float:
 
 def serve(runtime: Runtime | Callable[[], Runtime], *, host: str = "127.0.0.1", port: int = 0,
           settings: ServerSettings = ServerSettings(), clock: Callable[[], float] = time.monotonic,
-          owner_of: Callable[[grpc.ServicerContext], str | None] = lambda context: None) -> RideServer:
+          owner_of: Callable[[grpc.ServicerContext], str | None] | None = None) -> RideServer:
     """Start the server on host:port (0 = any free port), load the runtime (a Runtime or a
-    factory), warm it up and return once health is SERVING."""
+    factory), warm it up and return once health is SERVING. ``settings.api_keys`` turns on API
+    keys (``owner_of`` then defaults to the caller's key); ``settings.tls_*`` turn on TLS."""
     n = settings.max_message_bytes
     ka_ms = int(settings.keepalive_time_s * 1000)
+    keys = ApiKeys(settings.api_keys)
+    credentials = server_credentials(settings.tls_cert_file, settings.tls_key_file)
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=settings.max_workers, thread_name_prefix="ride-grpc"),
+                         interceptors=[ApiKeyInterceptor(keys)] if keys else None,
                          options=[("grpc.max_receive_message_length", n), ("grpc.max_send_message_length", n),
                                   ("grpc.keepalive_time_ms", ka_ms), ("grpc.keepalive_timeout_ms", 10_000)])
-    servicer = RideServicer(owner_of)
-    pb_grpc.add_RideServicer_to_server(servicer, server)
+    servicer = RideServicer(owner_of or owner_of_for(keys))
+    add_servicer(servicer, server)
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     for name in ("", SERVICE_NAME):
         health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
     reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
-    bound = server.add_insecure_port(f"{host}:{port}")
+    address = f"{host}:{port}"
+    bound = server.add_insecure_port(address) if credentials is None else server.add_secure_port(address, credentials)
     if bound == 0:
         raise ConfigError(f"cannot listen on {host}:{port}")
     server.start()
@@ -239,7 +321,10 @@ def serve(runtime: Runtime | Callable[[], Runtime], *, host: str = "127.0.0.1", 
     manager = SessionManager(rt, max_sessions=settings.max_sessions, max_queued_frames=settings.max_queued_frames,
                              idle_timeout_s=settings.idle_timeout_s, clock=clock).start()
     servicer.manager = manager
+    default_metrics().track_manager(manager)   # ride_sessions_live (service/metrics.py)
+    servicer.ready_at = time.monotonic()
     for name in ("", SERVICE_NAME):
         health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
-    log.info("serving %s on %s:%d (maps %s)", SERVICE_NAME, host, bound, sorted(rt.maps))
+    log.info("serving %s on %s:%d (maps %s, %s, %s)", SERVICE_NAME, host, bound, sorted(rt.maps),
+             "TLS" if credentials else "plaintext", f"{len(keys.keys)} API keys" if keys else "no API keys")
     return RideServer(server, bound, manager, health_servicer)

@@ -50,18 +50,100 @@ def parse_maps(specs: list[str]) -> dict[str, Path]:
 
 def _serve_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ride serve", description="serve the streaming runtime over gRPC")
-    p.add_argument("--map", action="append", required=True, metavar="NAME=PATH.ply", help="a map by name (repeat)")
-    p.add_argument("--prior", default="map", help="onnx:PATH | map (simulated needs ground truth: not servable)")
-    p.add_argument("--matcher", default=None, help="matcher name (default: the runtime's)")
-    p.add_argument("--host", default="127.0.0.1", help="interface to listen on (0.0.0.0: all)")
-    p.add_argument("--grpc-port", type=int, default=50051)
-    p.add_argument("--max-sessions", type=int, default=DEFAULTS.max_sessions)
-    p.add_argument("--max-queued", type=int, default=DEFAULTS.max_queued_frames, help="queued frames per session")
-    p.add_argument("--idle-timeout", type=float, default=DEFAULTS.idle_timeout_s, help="seconds")
-    p.add_argument("--max-message-mb", type=float, default=DEFAULTS.max_message_bytes / 2**20)
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    p.add_argument("--map", action="append", default=None, metavar="NAME=PATH.ply",
+                   help="a map by name (repeat; default: $RIDE_MAPS)")
+    # None = from the RIDE_* environment, else the Settings default (service/settings.py; _merge_env)
+    p.add_argument("--prior", default=None, help="onnx:PATH | map (simulated needs ground truth: not servable; "
+                                                 "default: $RIDE_PRIOR or map)")
+    p.add_argument("--matcher", default=None, help="matcher name (default: $RIDE_MATCHER or the runtime's)")
+    p.add_argument("--host", default=None, help="interface to listen on (0.0.0.0: all; default: $RIDE_HOST or "
+                                                "127.0.0.1)")
+    p.add_argument("--grpc-port", type=int, default=None, help="default: $RIDE_GRPC_PORT or 50051")
+    p.add_argument("--max-sessions", type=int, default=None, help=f"default: $RIDE_MAX_SESSIONS or "
+                                                                  f"{DEFAULTS.max_sessions}")
+    p.add_argument("--max-queued", type=int, default=None, help=f"queued frames per session (default: "
+                                                                f"$RIDE_MAX_QUEUED_FRAMES or {DEFAULTS.max_queued_frames})")
+    p.add_argument("--idle-timeout", type=float, default=None, help=f"seconds (default: $RIDE_IDLE_TIMEOUT_S or "
+                                                                    f"{DEFAULTS.idle_timeout_s:g})")
+    p.add_argument("--max-message-mb", type=float, default=None, help="largest gRPC message / HTTP upload (default: "
+                                                                      "$RIDE_MAX_MESSAGE_MB or 16)")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: $RIDE_THREADS "
+                                                             "or 2)")
+    p.add_argument("--api-key", action="append", default=None, metavar="KEY",
+                   help="accept this API key (repeat; default: $RIDE_API_KEYS; none = no auth)")
+    p.add_argument("--tls-cert", default=None, help="PEM certificate chain (default: $RIDE_TLS_CERT_FILE)")
+    p.add_argument("--tls-key", default=None, help="PEM private key (default: $RIDE_TLS_KEY_FILE)")
+    p.add_argument("--http-port", type=int, default=None,
+                   help="also serve the HTTP app and dashboard here, over the same sessions (0 = any free port; "
+                        "default: $RIDE_HTTP_PORT; unset = no HTTP)")
+    p.add_argument("--demo", action="store_true", default=None,
+                   help="generate a small synthetic world at start-up: map 'demo' and the dashboard's bundled route "
+                        "(default: $RIDE_DEMO)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
+
+
+def env_settings(a: argparse.Namespace) -> tuple[dict[str, Path], dict]:
+    """Maps, API keys and TLS files: the command line, else the ``RIDE_*`` environment
+    (service.settings; an unknown RIDE_* variable is an error). Returns (maps, access settings)."""
+    from service.settings import load_settings
+
+    env = load_settings()
+    maps = parse_maps(a.map) if a.map else dict(env.maps)
+    if not maps:
+        raise ConfigError("no maps to serve: give --map NAME=PATH.ply (repeat) or set RIDE_MAPS")
+    cert = a.tls_cert or (str(env.tls_cert_file) if env.tls_cert_file else None)
+    key = a.tls_key or (str(env.tls_key_file) if env.tls_key_file else None)
+    return maps, {"api_keys": tuple(a.api_key or env.api_keys), "tls_cert_file": cert, "tls_key_file": key}
+
+
+# command-line option → Settings field
+CLI_SETTINGS = {"prior": "prior", "matcher": "matcher", "host": "host", "grpc_port": "grpc_port",
+                "http_port": "http_port", "max_sessions": "max_sessions", "max_queued": "max_queued_frames",
+                "idle_timeout": "idle_timeout_s", "max_message_mb": "max_message_mb", "threads": "threads",
+                "demo": "demo"}
+
+
+def _merge_env(a: argparse.Namespace) -> None:
+    """Options not given on the command line from the RIDE_* environment, else the Settings
+    defaults (ConfigError naming an unknown or bad RIDE_* variable)."""
+    from service.settings import load_settings
+    s = load_settings(**{f: getattr(a, arg) for arg, f in CLI_SETTINGS.items()})
+    for arg, f in CLI_SETTINGS.items():
+        setattr(a, arg, getattr(s, f))
+    logging.getLogger().setLevel(logging.DEBUG if a.verbose else s.log_level)   # RIDE_LOG_LEVEL
+
+
+def _demo_route(a: argparse.Namespace):
+    """With --demo / RIDE_DEMO: the synthetic demo world (service.demo_route), its map added to --map."""
+    from service.settings import load_settings
+    if not a.demo:
+        return None
+    import atexit
+    import shutil
+    import tempfile
+
+    from service.demo_route import make_demo_route
+    tmp = tempfile.mkdtemp(prefix="ride-demo-")
+    atexit.register(shutil.rmtree, tmp, True)
+    print("ride serve: generating the demo world ...", flush=True)
+    demo = make_demo_route(tmp)
+    a.map = (a.map or [f"{k}={v}" for k, v in load_settings().maps.items()]) + [f"{demo.map_id}={demo.map_path}"]
+    return demo
+
+
+def _start_http(a: argparse.Namespace, grpc: ServerSettings, demo):
+    """With --http-port / RIDE_HTTP_PORT: the HTTP app, listening before the runtime loads
+    (/readyz 503 until ``attach``), with the gRPC server's limits, keys and TLS files."""
+    from service.http_app import HttpBeside
+    from service.settings import load_settings
+    if a.http_port is None:
+        return None
+    s = load_settings(host=a.host, http_port=a.http_port, max_sessions=grpc.max_sessions,
+                      max_queued_frames=grpc.max_queued_frames, idle_timeout_s=grpc.idle_timeout_s,
+                      max_message_mb=grpc.max_message_bytes / 2**20, api_keys=list(grpc.api_keys),
+                      tls_cert_file=grpc.tls_cert_file, tls_key_file=grpc.tls_key_file)
+    return HttpBeside(s, demo=demo)
 
 
 def serve_main(argv: list[str]) -> int:
@@ -70,12 +152,15 @@ def serve_main(argv: list[str]) -> int:
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
+        _merge_env(a)
         if a.prior.startswith("simulated"):
             raise ConfigError("--prior simulated needs each frame's ground-truth depth, which served frames do not "
                               "carry; use map or onnx:PATH")
-        maps = parse_maps(a.map)
+        demo = _demo_route(a)
+        maps, access = env_settings(a)
         settings = ServerSettings(max_sessions=a.max_sessions, max_queued_frames=a.max_queued,
-                                  idle_timeout_s=a.idle_timeout, max_message_bytes=int(a.max_message_mb * 2**20))
+                                  idle_timeout_s=a.idle_timeout, max_message_bytes=int(a.max_message_mb * 2**20),
+                                  **access)
 
         def load() -> Runtime:
             from ride.matching import DEFAULT_MATCHER
@@ -83,17 +168,26 @@ def serve_main(argv: list[str]) -> int:
             return Runtime({k: read_ply(v) for k, v in maps.items()}, prior=a.prior,
                            matcher=a.matcher or DEFAULT_MATCHER, threads=a.threads)
 
+        http = _start_http(a, settings, demo)
         server = serve(load, host=a.host, port=a.grpc_port, settings=settings)
+        if http is not None:
+            http.attach(server.manager)   # one runtime, one SessionManager, both transports
     except RideError as e:
         print(f"ride serve: error: {e}", file=sys.stderr)
         return 2
-    print(f"ride serve: {sorted(maps)} on {a.host}:{server.port} (gRPC, health SERVING)", flush=True)
+    access = ", TLS" if settings.tls_cert_file else ""
+    access += f", {len(settings.api_keys)} API keys" if settings.api_keys else ""
+    print(f"ride serve: {sorted(maps)} on {a.host}:{server.port} (gRPC, health SERVING{access})", flush=True)
+    if http is not None:
+        print(f"ride serve: HTTP on {http.server.url} (dashboard at /, API at /v1, /readyz, /metrics)", flush=True)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         server.server.wait_for_termination()
     except KeyboardInterrupt:
         pass
     finally:
+        if http is not None:
+            http.stop()
         server.stop(grace_s=5.0)
     return 0
 
@@ -111,6 +205,8 @@ def _replay_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", choices=[x.value for x in FramePolicy], default=FramePolicy.PROCESS_ALL.value)
     p.add_argument("--depth-encoding", choices=[x.value for x in DepthEncoding], default=DepthEncoding.FLOAT32_M.value)
     p.add_argument("--image-format", choices=["raw", "png", "jpeg"], default="raw")
+    p.add_argument("--api-key", default=None, help="sent as x-api-key")
+    p.add_argument("--tls-ca", default=None, help="PEM file of the server's CA / self-signed cert: use TLS")
     p.add_argument("--json", default=None)
     p.add_argument("--quiet", action="store_true")
     return p
@@ -183,10 +279,11 @@ def replay_main(argv: list[str]) -> int:
         seq = Sequence(a.seq)
         frames = list(range(0, len(seq), a.every))[: a.frames]
         options = SessionOptions(FramePolicy(a.policy), DepthEncoding(a.depth_encoding))
-        with RideClient(a.server) as client:
+        roots = Path(a.tls_ca).read_bytes() if a.tls_ca else None
+        with RideClient(a.server, api_key=a.api_key, root_certificates=roots) as client:
             res = replay(client, seq, a.map, frames, seed=a.seed, noise_t_m=a.noise_t, noise_r_deg=a.noise_r,
                          options=options, image_format=a.image_format, progress=not a.quiet)
-    except RideError as e:
+    except (RideError, OSError) as e:
         print(f"ride replay: error: {e}", file=sys.stderr)
         return 2
     print(format_replay(res))

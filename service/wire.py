@@ -13,15 +13,15 @@ from ride.pipeline import QueryFrame
 from ride.reloc import RelocStatus
 from ride.reloc.pnp import PoseQuality
 from service._gen import ride_pb2 as pb
-from service.codec import (DepthEncoding, decode_depth, decode_image, encode_depth, encode_image, pack_mask,
+from service.codec import (DepthEncoding, check_frame_size, decode_depth, decode_image, encode_depth, encode_image, pack_mask,
                            pose_from_values, raw_rgb, unpack_mask)
 from service.sessions import FrameOutcome, FramePolicy, MapInfo, SessionInfo, SessionOptions, SessionStatus
 
 
 def options_from_proto(msg: pb.SessionOptions) -> SessionOptions:
-    policy = pb.FramePolicy.Name(msg.frame_policy) if msg.frame_policy else FramePolicy.PROCESS_ALL.value
-    enc = pb.DepthEncoding.Name(msg.depth_encoding) if msg.depth_encoding else DepthEncoding.FLOAT32_M.value
-    try:
+    try:   # proto3 enums are open: an unknown number arrives as is, and Name() raises ValueError
+        policy = pb.FramePolicy.Name(msg.frame_policy) if msg.frame_policy else FramePolicy.PROCESS_ALL.value
+        enc = pb.DepthEncoding.Name(msg.depth_encoding) if msg.depth_encoding else DepthEncoding.FLOAT32_M.value
         return SessionOptions(FramePolicy(policy), DepthEncoding(enc))
     except ValueError:
         raise InvalidInputError(f"unknown session options frame_policy={msg.frame_policy} "
@@ -34,7 +34,8 @@ def options_to_proto(o: SessionOptions) -> pb.SessionOptions:
 
 
 def camera_to_K(cam: pb.CameraIntrinsics) -> tuple[np.ndarray, int, int]:
-    """(K [3, 3] px, width, height) of a request's camera (checked by the runtime)."""
+    """(K [3, 3] px, width, height) of a request's camera (K checked by the runtime)."""
+    check_frame_size(int(cam.width), int(cam.height), name="camera")
     return make_K(cam.fx, cam.fy, cam.cx, cam.cy), int(cam.width), int(cam.height)
 
 

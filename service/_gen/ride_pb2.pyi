@@ -267,3 +267,21 @@ class ResumeSessionRequest(_message.Message):
     state: bytes
     options: SessionOptions
     def __init__(self, session_id: _Optional[str] = ..., state: _Optional[bytes] = ..., options: _Optional[_Union[SessionOptions, _Mapping]] = ...) -> None: ...
+
+class GetServerStatsRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class ServerStats(_message.Message):
+    __slots__ = ("rss_bytes", "peak_rss_bytes", "sessions_live", "max_sessions", "uptime_s")
+    RSS_BYTES_FIELD_NUMBER: _ClassVar[int]
+    PEAK_RSS_BYTES_FIELD_NUMBER: _ClassVar[int]
+    SESSIONS_LIVE_FIELD_NUMBER: _ClassVar[int]
+    MAX_SESSIONS_FIELD_NUMBER: _ClassVar[int]
+    UPTIME_S_FIELD_NUMBER: _ClassVar[int]
+    rss_bytes: int
+    peak_rss_bytes: int
+    sessions_live: int
+    max_sessions: int
+    uptime_s: float
+    def __init__(self, rss_bytes: _Optional[int] = ..., peak_rss_bytes: _Optional[int] = ..., sessions_live: _Optional[int] = ..., max_sessions: _Optional[int] = ..., uptime_s: _Optional[float] = ...) -> None: ...

@@ -74,6 +74,11 @@ class RideStub:
                 request_serializer=ride_dot_v1_dot_ride__pb2.ResumeSessionRequest.SerializeToString,
                 response_deserializer=ride_dot_v1_dot_ride__pb2.SessionInfo.FromString,
                 _registered_method=True)
+        self.GetServerStats = channel.unary_unary(
+                '/ride.v1.Ride/GetServerStats',
+                request_serializer=ride_dot_v1_dot_ride__pb2.GetServerStatsRequest.SerializeToString,
+                response_deserializer=ride_dot_v1_dot_ride__pb2.ServerStats.FromString,
+                _registered_method=True)
 
 
 class RideServicer:
@@ -134,6 +139,13 @@ class RideServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def GetServerStats(self, request, context):
+        """The replica's load and memory (for load tests and dashboards); no session data.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_RideServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -176,6 +188,11 @@ def add_RideServicer_to_server(servicer, server):
                     servicer.ResumeSession,
                     request_deserializer=ride_dot_v1_dot_ride__pb2.ResumeSessionRequest.FromString,
                     response_serializer=ride_dot_v1_dot_ride__pb2.SessionInfo.SerializeToString,
+            ),
+            'GetServerStats': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetServerStats,
+                    request_deserializer=ride_dot_v1_dot_ride__pb2.GetServerStatsRequest.FromString,
+                    response_serializer=ride_dot_v1_dot_ride__pb2.ServerStats.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -394,6 +411,33 @@ class Ride:
             '/ride.v1.Ride/ResumeSession',
             ride_dot_v1_dot_ride__pb2.ResumeSessionRequest.SerializeToString,
             ride_dot_v1_dot_ride__pb2.SessionInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetServerStats(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/ride.v1.Ride/GetServerStats',
+            ride_dot_v1_dot_ride__pb2.GetServerStatsRequest.SerializeToString,
+            ride_dot_v1_dot_ride__pb2.ServerStats.FromString,
             options,
             channel_credentials,
             insecure,

@@ -1,0 +1,403 @@
+"""The HTTP half of the service: a FastAPI app over the SAME ``SessionManager`` as the gRPC server
+(one runtime serves both), its dashboard, and a uvicorn server in a thread.
+
+    app = create_app(manager, settings, runtime_ready=event)   # manager: a SessionManager or a getter
+    server = HttpServer(app, settings, port=0).start()         # server.port, server.url, server.stop()
+
+Routes (docs/service.md "HTTP API"; the schema is at /openapi.json): ``/v1/sessions`` (create),
+``/v1/sessions/{id}`` (get, delete), ``/v1/sessions/{id}/frames`` (multipart ``image`` +
+``meta`` JSON → result JSON), ``/v1/sessions/{id}/snapshot``, ``/v1/sessions/{id}/resume``,
+``/v1/sessions:resume`` (snapshot bytes in the body), ``/v1/maps``, ``/v1/demo...`` (with a demo
+route), ``/healthz``, ``/readyz``, ``/metrics`` and the dashboard at ``/``.
+
+Errors: every RIDE error answers with its ``STATUS_TABLE`` HTTP code and ``{"code", "message"}``;
+429 carries ``Retry-After`` (whole seconds) and ``retry-after-ms``; request validation problems
+are 400 (not FastAPI's 422), a body over ``settings.max_message_mb`` is 413 before it is parsed,
+a missing or wrong API key is 401 before the body is read.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+import anyio.to_thread
+import uvicorn
+from fastapi import Depends, FastAPI, File, Form, Request, Security, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.security import APIKeyHeader, HTTPBearer
+from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from ride.errors import ConfigError, InvalidInputError, RideError
+from service.auth import API_KEY_HEADER, ApiKeys
+from service.codec import encode_image
+from service.demo_route import DemoRoute
+from service.errors import INTERNAL, NotReadyError, ResourceExhaustedError, SessionNotFoundError, status_of
+from service.http_models import (CreateSessionIn, ErrorOut, FrameResultOut, MapOut, OptionsIn, SessionOut,
+                                 camera_K, frame_from_parts, map_json, parse_meta, result_json, session_json,
+                                 validation_message)
+from service.metrics import CONTENT_TYPE, Metrics, default_metrics, observe_error, observe_frame, observe_rejection
+from service.sessions import SessionManager
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+DASHBOARD_DIR = Path(__file__).resolve().parent / "dashboard"
+BODY_METHODS = {"POST", "PUT", "PATCH"}
+DRAIN_MAX_BYTES = 64 * 2**20   # an oversized body up to this is read and discarded before the 413
+ERRORS = {400: {"model": ErrorOut}, 401: {"model": ErrorOut}, 404: {"model": ErrorOut}, 409: {"model": ErrorOut},
+          413: {"model": ErrorOut}, 429: {"model": ErrorOut}, 503: {"model": ErrorOut}}
+
+
+def _error_response(code: str, http: int, message: str, retry_after_s: float | None = None,
+                    headers: dict[str, str] | None = None) -> JSONResponse:
+    body: dict[str, Any] = {"code": code, "message": message}
+    headers = dict(headers or {})
+    if retry_after_s is not None:
+        body["retry_after_s"] = retry_after_s
+        headers["Retry-After"] = str(max(1, math.ceil(retry_after_s)))
+        headers["retry-after-ms"] = str(math.ceil(retry_after_s * 1000))
+    return JSONResponse(body, status_code=http, headers=headers)
+
+
+def error_response(error: BaseException) -> JSONResponse:
+    """A RIDE error → its STATUS_TABLE code and message; anything else → 500 without details."""
+    st = status_of(error)
+    observe_error(error, transport="http")
+    if st is INTERNAL or not isinstance(error, RideError):
+        log.error("internal error", exc_info=error)
+        return _error_response(INTERNAL.grpc, 500, f"internal error ({type(error).__name__}); see the server log")
+    retry = error.retry_after_s if isinstance(error, ResourceExhaustedError) else (
+        1.0 if isinstance(error, NotReadyError) else None)
+    return _error_response(st.grpc, st.http, str(error), retry)
+
+
+class _Gate:
+    """Pure ASGI middleware in front of the app, before any body is parsed: 401 for /v1 calls
+    without an accepted API key (the owner id goes to ``scope["state"]["ride_owner"]``) and 413
+    for a body over ``limit_bytes`` (Content-Length, or counted while buffering it — memory
+    stays bounded by the limit)."""
+
+    def __init__(self, app, *, keys: ApiKeys, limit_bytes: int):
+        self.app = app
+        self.keys = keys
+        self.limit = limit_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        scope.setdefault("state", {})["ride_owner"] = None
+        if self.keys and scope["path"].startswith("/v1/"):
+            presented = headers.get(API_KEY_HEADER)
+            auth = headers.get("authorization", "")
+            if presented is None and auth[:7].lower() == "bearer ":
+                presented = auth[7:].strip()
+            owner = self.keys.match(presented)
+            if owner is None:
+                observe_rejection("unauthenticated", transport="http", code="UNAUTHENTICATED")
+                why = "missing" if not presented else "not a valid key"
+                resp = _error_response("UNAUTHENTICATED", 401, f"API key ({API_KEY_HEADER} header or Authorization: "
+                                       f"Bearer) is {why}", headers={"WWW-Authenticate": "Bearer"})
+                return await resp(scope, receive, send)
+            scope["state"]["ride_owner"] = owner
+        if scope["method"] not in BODY_METHODS:
+            return await self.app(scope, receive, send)
+        length = headers.get("content-length")
+        if length is not None and length.isdigit() and int(length) > self.limit:
+            return await self._too_large(int(length), scope, receive, send)
+        chunks, size, more = [], 0, True
+        while more:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
+                return
+            chunks.append(msg.get("body", b""))
+            size += len(chunks[-1])
+            more = msg.get("more_body", False)
+            if size > self.limit:
+                return await self._too_large(size, scope, receive, send, more=more)
+        body = b"".join(chunks)
+        sent = False
+
+        async def replay():
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        return await self.app(scope, replay, send)
+
+    async def _too_large(self, size: int, scope, receive, send, *, more: bool = True):
+        observe_rejection("upload_too_large", transport="http", code="RESOURCE_EXHAUSTED")
+        resp = _error_response("RESOURCE_EXHAUSTED", 413, f"request body is at least {size} bytes; this server "
+                               f"accepts at most {self.limit} (RIDE_MAX_MESSAGE_MB)")
+        # Read (and discard) the rest so that the client, still sending, gets the answer instead of
+        # a connection reset; past DRAIN_MAX_BYTES the connection is closed instead.
+        drained = 0
+        while more and drained < DRAIN_MAX_BYTES:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
+                return
+            drained += len(msg.get("body", b""))
+            more = msg.get("more_body", False)
+        if more:
+            resp.headers["Connection"] = "close"
+        await resp(scope, receive, send)
+
+
+def _ready_fn(runtime_ready: threading.Event | Callable[[], bool]) -> Callable[[], bool]:
+    return runtime_ready.is_set if isinstance(runtime_ready, threading.Event) else runtime_ready
+
+
+def create_app(manager: SessionManager | Callable[[], SessionManager | None], settings: Settings, *,
+               runtime_ready: threading.Event | Callable[[], bool], demo: DemoRoute | None = None,
+               metrics: Metrics | None = None) -> FastAPI:
+    """The HTTP app over ``manager`` (or a getter returning None until the runtime is loaded).
+    ``runtime_ready`` says when the models are loaded and warmed (``/readyz``)."""
+    keys = ApiKeys(settings.api_keys)   # ConfigError for a malformed key
+    metrics = metrics or default_metrics()
+    get_manager = manager if callable(manager) else (lambda: manager)
+    ready = _ready_fn(runtime_ready)
+    tracked: list[SessionManager] = []
+
+    def manager_dep() -> SessionManager:
+        m = get_manager() if ready() else None
+        if m is None:
+            raise NotReadyError("the runtime is still loading; retry when /readyz says ready")
+        if not tracked:
+            tracked.append(m)
+            metrics.track_manager(m)
+        return m
+
+    def owner_dep(request: Request, _key: str | None = Security(APIKeyHeader(name=API_KEY_HEADER, auto_error=False)),
+                  _bearer: Any = Security(HTTPBearer(auto_error=False))) -> str | None:
+        return request.scope.get("state", {}).get("ride_owner")   # set by _Gate after checking the key
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        # blocking frame calls wait for their turn in a worker thread: room for every queued frame
+        limiter = anyio.to_thread.current_default_thread_limiter()
+        limiter.total_tokens = max(limiter.total_tokens, settings.max_sessions * (settings.max_queued_frames + 1) + 8)
+        yield
+
+    app = FastAPI(title="RIDE", version="1", lifespan=lifespan,
+                  description="Streaming dense metric depth: sessions over one runtime (docs/service.md).")
+    app.state.settings = settings
+
+    @app.exception_handler(RideError)
+    async def _ride_error(request: Request, e: RideError):
+        return error_response(e)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, e: RequestValidationError):
+        err = InvalidInputError(validation_message(e.errors()))
+        return error_response(err)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, e: StarletteHTTPException):
+        code = {400: "INVALID_ARGUMENT", 404: "NOT_FOUND", 405: "UNIMPLEMENTED"}.get(e.status_code, "UNKNOWN")
+        return _error_response(code, e.status_code, str(e.detail))
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, e: Exception):
+        return error_response(e)
+
+    # ---- probes and metrics (no API key: load balancers and scrapers carry none) -------------
+
+    @app.get("/healthz", tags=["probes"], summary="the process is alive")
+    def healthz() -> dict:
+        return {"status": "alive"}
+
+    @app.get("/readyz", tags=["probes"], summary="200 once the models are loaded and warmed, 503 before",
+             responses={503: {"model": ErrorOut}})
+    def readyz():
+        if not ready() or get_manager() is None:
+            return _error_response("UNAVAILABLE", 503, "the runtime is still loading", 1.0)
+        return {"status": "ready"}
+
+    @app.get("/metrics", tags=["probes"], summary="Prometheus text format", response_class=Response)
+    def metrics_route() -> Response:
+        return Response(metrics.exposition(), media_type=CONTENT_TYPE)
+
+    # ---- sessions ------------------------------------------------------------------------------
+
+    @app.get("/v1/maps", tags=["sessions"], response_model=list[MapOut], responses=ERRORS)
+    def list_maps(m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)):
+        return [map_json(x) for x in m.list_maps()]
+
+    @app.post("/v1/sessions", tags=["sessions"], status_code=201, response_model=SessionOut, responses=ERRORS)
+    def create_session(req: CreateSessionIn, m: SessionManager = Depends(manager_dep),
+                       owner: str | None = Depends(owner_dep)):
+        info = m.create(req.map_id, camera_K(req), req.width, req.height, options=req.options.to_options(),
+                        owner=owner)
+        return JSONResponse(session_json(info), status_code=201)
+
+    @app.post("/v1/sessions:resume", tags=["sessions"], status_code=201, response_model=SessionOut, responses=ERRORS,
+              summary="a NEW session continuing a snapshot (the snapshot's bytes as the request body)")
+    async def resume_from_bytes(request: Request, frame_policy: str = "PROCESS_ALL",
+                                depth_encoding: str = "UINT16_MM", m: SessionManager = Depends(manager_dep),
+                                owner: str | None = Depends(owner_dep)):
+        data = await request.body()
+        try:
+            options = OptionsIn(frame_policy=frame_policy, depth_encoding=depth_encoding).to_options()
+        except ValueError as e:
+            raise InvalidInputError(f"resume options: {e}") from None
+        info = await anyio.to_thread.run_sync(lambda: m.resume_from_bytes(data, options=options, owner=owner))
+        return JSONResponse(session_json(info), status_code=201)
+
+    @app.get("/v1/sessions/{session_id}", tags=["sessions"], response_model=SessionOut, responses=ERRORS)
+    def get_session(session_id: str, m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)):
+        return session_json(m.get(session_id, owner=owner))
+
+    @app.delete("/v1/sessions/{session_id}", tags=["sessions"], response_model=SessionOut, responses=ERRORS)
+    def close_session(session_id: str, m: SessionManager = Depends(manager_dep),
+                      owner: str | None = Depends(owner_dep)):
+        return session_json(m.close(session_id, owner=owner))
+
+    @app.post("/v1/sessions/{session_id}/snapshot", tags=["sessions"], response_class=Response, responses=ERRORS,
+              summary="the state after the last processed frame (application/octet-stream)")
+    def snapshot(session_id: str, m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)):
+        s = m.snapshot(session_id, owner=owner)
+        return Response(s.state, media_type="application/octet-stream",
+                        headers={"x-ride-session-id": s.session_id, "x-ride-frames-processed": str(s.frames_processed),
+                                 "x-ride-last-timestamp-ns": str(s.last_timestamp_ns or "")})
+
+    @app.post("/v1/sessions/{session_id}/resume", tags=["sessions"], response_model=SessionOut, responses=ERRORS)
+    def resume(session_id: str, m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)):
+        return session_json(m.resume(session_id, owner=owner))
+
+    @app.post("/v1/sessions/{session_id}/frames", tags=["frames"], response_model=FrameResultOut, responses=ERRORS,
+              summary="process one frame in the session's order")
+    def process_frame(session_id: str,
+                      image: UploadFile = File(description="JPEG or PNG, 8-bit, the session's width×height"),
+                      meta: str = Form(description='JSON: {"T_cw_coarse": [16 numbers, row-major, world → camera], '
+                                       '"timestamp_ns": int, "depth_format": "png16"|"float32", '
+                                       '"mask_format": "packbits"|"png8"}'),
+                      m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)):
+        fm = parse_meta(meta)
+        frame = frame_from_parts(image.file.read(), fm)
+        outcome = m.process(session_id, frame, owner=owner)
+        observe_frame(outcome.result, transport="http", dropped_before=outcome.dropped_before, metrics=metrics)
+        return JSONResponse(result_json(outcome, fm.depth_format, fm.mask_format))
+
+    # ---- the dashboard's bundled route ---------------------------------------------------------
+
+    def demo_dep() -> DemoRoute:
+        if demo is None:
+            raise SessionNotFoundError("this server has no demo route (start it with RIDE_DEMO=1 / --demo)")
+        return demo
+
+    def demo_index(i: int, d: DemoRoute) -> int:
+        if not 0 <= i < len(d):
+            raise SessionNotFoundError(f"demo frame {i} does not exist (0..{len(d) - 1})")
+        return i
+
+    @app.get("/v1/demo", tags=["demo"], responses=ERRORS)
+    def demo_info(d: DemoRoute = Depends(demo_dep), owner: str | None = Depends(owner_dep)):
+        return {"map_id": d.map_id, "n_frames": len(d), "camera": d.camera()}
+
+    @app.get("/v1/demo/frames/{i}", tags=["demo"], responses=ERRORS,
+             summary="frame i of the demo route: its coarse pose, timestamp and where its image is")
+    def demo_frame(i: int, d: DemoRoute = Depends(demo_dep), owner: str | None = Depends(owner_dep)):
+        demo_index(i, d)
+        return {"index": i, "timestamp_ns": d.timestamp_ns(i), "timestamp_ns_text": str(d.timestamp_ns(i)),
+                "T_cw_coarse": d.coarse_T_cw(i).ravel().tolist(),
+                "image_url": f"/v1/demo/frames/{i}/image.png"}
+
+    @app.get("/v1/demo/frames/{i}/image.png", tags=["demo"], response_class=Response, responses=ERRORS)
+    def demo_image(i: int, d: DemoRoute = Depends(demo_dep), owner: str | None = Depends(owner_dep)):
+        return Response(encode_image(d.image(demo_index(i, d)), "png"), media_type="image/png")
+
+    # ---- the dashboard -------------------------------------------------------------------------
+
+    @app.get("/", include_in_schema=False)
+    def dashboard() -> FileResponse:
+        return FileResponse(DASHBOARD_DIR / "index.html")
+
+    app.mount("/dashboard", StaticFiles(directory=DASHBOARD_DIR), name="dashboard")
+
+    app.add_middleware(_Gate, keys=keys, limit_bytes=settings.max_message_bytes)
+    return app
+
+
+class HttpServer:
+    """uvicorn serving ``app`` in a thread on a socket bound at construction (``port`` 0 = any
+    free one), with TLS when ``settings`` has a certificate and key."""
+
+    def __init__(self, app: FastAPI, settings: Settings, *, host: str | None = None, port: int | None = None):
+        self.host = host or settings.host
+        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
+        self.sock = socket.socket(family, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        want = settings.http_port if port is None else port
+        try:
+            self.sock.bind((self.host, want or 0))
+        except OSError as e:
+            self.sock.close()
+            raise ConfigError(f"cannot listen on {self.host}:{want} for HTTP ({e.strerror})") from None
+        self.port = self.sock.getsockname()[1]
+        self.tls = settings.tls
+        config = uvicorn.Config(app, log_config=None, access_log=False, lifespan="on", timeout_graceful_shutdown=5,
+                                ssl_certfile=str(settings.tls_cert_file) if settings.tls else None,
+                                ssl_keyfile=str(settings.tls_key_file) if settings.tls else None)
+        self.server = uvicorn.Server(config)
+        self._thread = threading.Thread(target=self._run, name="ride-http", daemon=True)
+        self._error: BaseException | None = None
+
+    @property
+    def url(self) -> str:
+        host = "localhost" if self.host in ("0.0.0.0", "::") else self.host
+        return f"{'https' if self.tls else 'http'}://{host}:{self.port}"
+
+    def _run(self) -> None:
+        try:
+            self.server.run(sockets=[self.sock])
+        except BaseException as e:   # noqa: BLE001 - reported by start()
+            self._error = e
+
+    def start(self, timeout_s: float = 30.0) -> HttpServer:
+        """Serve in the background; returns once uvicorn accepts connections."""
+        self._thread.start()
+        t_end = time.monotonic() + timeout_s
+        while not self.server.started:
+            if not self._thread.is_alive() or time.monotonic() > t_end:
+                self.sock.close()
+                raise ConfigError(f"the HTTP server did not start on {self.host}:{self.port}: "
+                                  f"{self._error or 'timeout'}")
+            time.sleep(0.02)
+        return self
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self._thread.join(timeout=10)
+        self.sock.close()
+
+
+class HttpBeside:
+    """The HTTP app started before the runtime loads (``/readyz`` 503, ``/v1`` 503) and made
+    ready with ``attach(manager)`` once the gRPC server's manager is warm: one runtime, one
+    ``SessionManager``, both transports."""
+
+    def __init__(self, settings: Settings, *, demo: DemoRoute | None = None):
+        self.ready = threading.Event()
+        self._manager: SessionManager | None = None
+        app = create_app(lambda: self._manager, settings, runtime_ready=self.ready, demo=demo)
+        self.server = HttpServer(app, settings).start()
+
+    def attach(self, manager: SessionManager) -> None:
+        self._manager = manager
+        self.ready.set()
+
+    def stop(self) -> None:
+        self.ready.clear()
+        self.server.stop()
