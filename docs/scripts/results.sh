@@ -1,27 +1,29 @@
 #!/usr/bin/env bash
-# Regenerates every table of docs/RESULTS.md (run from the repository root; ~30 min on 2 cores).
-#   docs/scripts/results.sh CHECKPOINT [OUT_DIR]
-# Needs ../shared (icl_livingroom1, FastDepth) and the test-seed worlds, made once with
+# Regenerates every table of docs/RESULTS.md (run from the repository root).
+#   docs/scripts/results.sh [CHECKPOINT] [OUT_DIR]
+# Needs ../shared (icl_livingroom1, FastDepth), the ICL map and the test-seed worlds, made once with
+#   .venv/bin/ride map build ../shared/data/icl_livingroom1 --every 10 --out runs/icl_every10.ply
 #   for s in 1 9 15; do .venv/bin/ride synth --seed $s --out runs/test_seeds/seed_$s --frames 60 --quiet; done
-# and the ICL map: .venv/bin/ride map build ../shared/data/icl_livingroom1 --every 10 --out runs/icl_every10.ply
+# Then: .venv/bin/python docs/scripts/results_tables.py docs/results
 set -euo pipefail
-CKPT=${1:?checkpoint}
+CKPT=${1:-models/checkpoints/ride_calibrator.pt}
 OUT=${2:-docs/results}
 FD=onnx:../shared/models/fastdepth/fastdepth_224.onnx
-METHODS=ride,ride_no_state,robust_scale_spatial,ride_shuffled_history,ride_shuffled_flow,ride_no_flow_conf,uniform_median,robust_scale,least_squares
+ALL=ride,ride_no_state,robust_scale_spatial,ride_shuffled_history,ride_shuffled_flow,ride_no_flow_conf,uniform_median,robust_scale,least_squares
+SOME=ride,ride_no_state,robust_scale_spatial,uniform_median,robust_scale,least_squares
 for mode in rgbd reloc; do
+  # every 2nd frame; the outage removes the anchors of sequence frames 100-109
   .venv/bin/ride eval ../shared/data/icl_livingroom1 --map runs/icl_every10.ply --prior "$FD" --anchors $mode \
-    --every 1 --outage 100 10 --checkpoint "$CKPT" --methods $METHODS --quiet --json "$OUT/results_icl_fastdepth_$mode.json"
+    --every 2 --outage 100 10 --checkpoint "$CKPT" --methods $ALL --quiet --json "$OUT/results_icl_fastdepth_$mode.json"
   for s in 1 9 15; do
     .venv/bin/ride eval runs/test_seeds/seed_$s --map runs/test_seeds/seed_$s/map.ply --prior "$FD" --anchors $mode \
-      --every 1 --outage 30 10 --checkpoint "$CKPT" --methods $METHODS --quiet --json "$OUT/results_synth${s}_fastdepth_$mode.json"
+      --every 1 --outage 30 10 --checkpoint "$CKPT" --methods $ALL --quiet --json "$OUT/results_synth${s}_fastdepth_$mode.json"
   done
 done
 # per prior backend (the checkpoint is trained on a mixture of all three), rgbd anchors, test seeds
 for prior in map simulated:7; do
   for s in 1 9 15; do
     .venv/bin/ride eval runs/test_seeds/seed_$s --map runs/test_seeds/seed_$s/map.ply --prior "$prior" --anchors rgbd \
-      --every 1 --outage 30 10 --checkpoint "$CKPT" --methods ride,ride_no_state,robust_scale_spatial,uniform_median,robust_scale,least_squares \
-      --quiet --json "$OUT/results_synth${s}_${prior%%:*}_rgbd.json"
+      --every 1 --outage 30 10 --checkpoint "$CKPT" --methods $SOME --quiet --json "$OUT/results_synth${s}_${prior%%:*}_rgbd.json"
   done
 done

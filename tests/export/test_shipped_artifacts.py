@@ -1,0 +1,44 @@
+"""The artifacts installed with the package are the shipped checkpoint's, and still match it:
+the calibrator graph against torch on the committed checkpoint (same tolerances as the export's
+parity, export/calibrator.py), the manifest's config hash against the checkpoint's."""
+
+import hashlib
+import json
+from pathlib import Path
+
+import onnx
+import torch
+
+from export.calibrator import measure_parity, parity_failures
+from models.train import load_checkpoint, read_checkpoint
+from ride.calibrator_runtime import CalibratorRuntime
+from ride.pipeline import PACKAGED_CALIBRATOR
+
+CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "ride_calibrator.pt"
+
+
+def test_manifest_names_the_shipped_checkpoint():
+    m = json.loads((PACKAGED_CALIBRATOR / "manifest.json").read_text())
+    ck = read_checkpoint(CHECKPOINT)
+    assert m["checkpoint"]["config_hash"] == ck["config_hash"] and m["checkpoint"]["stage"] == ck["stage"] == 3
+    assert m["checkpoint"]["metrics"] == json.loads(json.dumps(ck["metrics"]))
+    onnx_bytes = (PACKAGED_CALIBRATOR / "calibrator.onnx").read_bytes()
+    assert hashlib.sha256(onnx_bytes).hexdigest() == m["onnx_sha256"]
+    onnx.checker.check_model(onnx.load_from_string(onnx_bytes))
+
+
+def test_shipped_graph_matches_the_shipped_checkpoint():
+    torch.manual_seed(0)
+    model = load_checkpoint(CHECKPOINT)
+    rt = CalibratorRuntime(PACKAGED_CALIBRATOR, intra_op_threads=1)
+    diffs = measure_parity(model, rt._session, rt.height, rt.width, rt.max_anchors, seed=7)
+    bad = parity_failures(diffs["random"]) + parity_failures(diffs["chain"])
+    assert not bad, bad
+
+
+def test_shipped_checkpoint_was_trained_on_every_prior_backend():
+    # a fresh machine has only the map and simulated priors: the checkpoint must have seen both
+    ck = read_checkpoint(CHECKPOINT)
+    sim, gmap, learned = ck["train_config"]["priors"]["weights"]
+    assert sim > 0 and gmap > 0 and learned > 0
+    assert sum(p.numel() for p in load_checkpoint(CHECKPOINT).parameters()) == 44_639
