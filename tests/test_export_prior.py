@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import shared_path
+from shared_paths import shared_path
 from ride.cli import main
 from ride.errors import ConfigError, ModelUnavailableError
 from ride.prior import make_prior

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import skimage.data
 
-from conftest import shared_path
+from shared_paths import shared_path
 from ride.errors import ConfigError, InvalidInputError
 from ride.flow import (
     FlowConfig,

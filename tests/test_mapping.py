@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import shared_path
+from shared_paths import shared_path
 
 from ride import metrics
 from ride.errors import ConfigError, InvalidInputError

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import REPO, shared_path
+from shared_paths import REPO, shared_path
 from ride.errors import ConfigError, InvalidInputError
 from ride.geometry import make_K, project, scale_intrinsics, transform_points, unproject
 from ride.matching import MATCHER_NAMES, Matcher, MatcherConfig, Matches, make_matcher

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from conftest import shared_path
+from shared_paths import shared_path
 from ride.errors import MapFormatError
 from ride.gaussians import GaussianMap
 from ride.ply import read_ply, write_ply

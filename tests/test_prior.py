@@ -11,7 +11,7 @@ import pytest
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper  # noqa: E402
 
-from conftest import shared_path  # noqa: E402
+from shared_paths import shared_path  # noqa: E402
 from ride.errors import ConfigError, InvalidInputError, ModelUnavailableError  # noqa: E402
 from ride.geometry import invert_pose  # noqa: E402
 from ride.prior import FrameContext, PriorBackend, PriorState, apply_floor, make_prior  # noqa: E402

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from conftest import shared_path
+from shared_paths import shared_path
 from ride.errors import ConfigError, InvalidInputError
 from ride.gaussians import GaussianMap, rgb_to_sh_dc
 from ride.geometry import look_at, make_K, make_pose, scale_intrinsics

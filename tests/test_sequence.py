@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from conftest import shared_path
+from shared_paths import shared_path
 from ride.errors import SequenceFormatError
 from ride.geometry import axis_angle_to_rotmat, make_pose, pose_error
 from ride.sequence import Camera, Sequence, SequenceWriter

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import REPO, shared_path
+from shared_paths import REPO, shared_path
 from ride.errors import ModelUnavailableError
 from ride.matching import MatcherConfig, make_matcher
 from ride.matching.base import detection_size, resize_image

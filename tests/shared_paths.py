@@ -1,3 +1,8 @@
+"""Paths for tests: the repository root and ../shared data (tests skip, with a reason, without it).
+
+A plain module, not conftest.py: tests/service/ has its own conftest, and two modules named
+``conftest`` cannot both be imported by name."""
+
 from pathlib import Path
 
 import pytest
