@@ -24,6 +24,7 @@ import io
 import json
 import time
 import zipfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,8 @@ class PipelineConfig:
     localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
     cut_resets_flow: bool = True   # a detected cut (ride.flow.detect_cut) counts as missing flow
+    overlap: bool = True           # run prior and flow beside relocalization when the prior does not need
+                                   # the refined pose (learned priors); same results, less latency
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,6 +173,9 @@ class Runtime:
         self.matcher = make_matcher(matcher)
         self.calibrator = CalibratorRuntime(calibrator_dir, providers=providers, intra_op_threads=threads)
         self.working_size = self.calibrator.working_size   # (W, H)
+        # one worker: prior + flow of a frame overlap that frame's relocalization (numba, OpenCV and
+        # onnxruntime release the GIL); shared by all sessions, each step waits for its own job
+        self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ride-side") if config.overlap else None
 
     def new_session(self, map_id: str, K: np.ndarray, width: int, height: int) -> SessionState:
         """The state at the start of a route on map ``map_id`` with frames of width×height and K."""
@@ -212,24 +218,30 @@ def step(frame: QueryFrame, state: SessionState, runtime: Runtime, *, depth_gt: 
     cfg = runtime.config
     timings: dict[str, float] = {}
 
+    Wc, Hc = runtime.working_size
+    small = cv2.resize(image, (Wc, Hc), interpolation=cv2.INTER_AREA)
+
+    def prior_and_flow(T_cw: np.ndarray) -> tuple:
+        t0 = time.perf_counter()
+        ctx = FrameContext(index=state.frame_index, gmap=gmap, T_cw=T_cw, K=state.K, depth_gt=depth_gt)
+        out = runtime.prior.run(image, state.prior_state, frame_ctx=ctx)
+        t1 = time.perf_counter()
+        flow: FlowResult | None = None
+        if state.prev_image is not None:
+            flow = compute_flow(small, state.prev_image, cfg.flow)
+            if cfg.cut_resets_flow and detect_cut(flow, cfg.flow):
+                flow = None
+        return out, flow, (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+
+    # A prior that needs the refined pose (the map) runs after relocalization; any other beside it.
+    side = None
+    if runtime._side is not None and runtime.prior.kind != "map":
+        side = runtime._side.submit(prior_and_flow, T_coarse)
     reloc = relocalize(image, T_coarse, gmap, state.K, runtime.matcher, cfg.localizer)
     timings.update({k: v for k, v in reloc.timings_ms.items() if k != "total"})
     timings["reloc"] = reloc.timings_ms["total"]
-
-    t0 = time.perf_counter()
-    ctx = FrameContext(index=state.frame_index, gmap=gmap, T_cw=reloc.T_cw, K=state.K, depth_gt=depth_gt)
-    prior_out, prior_state = runtime.prior.run(image, state.prior_state, frame_ctx=ctx)
-    timings["prior"] = (time.perf_counter() - t0) * 1e3
-
-    Wc, Hc = runtime.working_size
-    t0 = time.perf_counter()
-    small = cv2.resize(image, (Wc, Hc), interpolation=cv2.INTER_AREA)
-    flow: FlowResult | None = None
-    if state.prev_image is not None:
-        flow = compute_flow(small, state.prev_image, cfg.flow)
-        if cfg.cut_resets_flow and detect_cut(flow, cfg.flow):
-            flow = None
-    timings["flow"] = (time.perf_counter() - t0) * 1e3
+    (prior_out, prior_state), flow, timings["prior"], timings["flow"] = (
+        side.result() if side is not None else prior_and_flow(reloc.T_cw))
 
     t0 = time.perf_counter()
     P_small, floor_small = _prior_to_working(prior_out.prior, prior_out.floor_mask, Wc, Hc)

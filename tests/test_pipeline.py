@@ -163,3 +163,21 @@ def test_serving_path_imports_no_torch(seq):
                          cwd=Path(__file__).resolve().parents[1])
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.startswith("ok xfeat_mnn")
+
+
+def test_overlapped_prior_and_flow_give_the_same_results(seq):
+    # a prior that needs no refined pose runs beside relocalization (PipelineConfig.overlap)
+    from ride.pipeline import PipelineConfig
+    gmap = {"room": read_ply(Path(seq.root) / "map.ply")}
+    outs = []
+    for overlap in (True, False):
+        rt = Runtime(gmap, prior="simulated:1", config=PipelineConfig(overlap=overlap), threads=1)
+        st = rt.new_session("room", seq.camera.K, 320, 240)
+        res = []
+        for i in range(3):
+            r, st = rt.step(_frame(seq, i), st, depth_gt=seq.load_depth(i))
+            res.append(r)
+        outs.append(res)
+    for a, b in zip(*outs):
+        _same(a, b)
+    assert outs[0][-1].flow_used and outs[0][-1].scale_initialised

@@ -20,12 +20,28 @@ def fmt(x, p=4):
     return "—" if x is None else f"{x:.{p}f}"
 
 
-def row(name, m):
+def common_frames(d: dict) -> dict:
+    """AbsRel / δ1 pooled over the frames that every method of the run scored (outside an outage
+    the per-frame baselines score every frame too), so all methods are compared on the same pixels'
+    frames; the protocol's own columns score each method on all of its valid output."""
+    names = list(d["methods"])
+    frames = [f for f in d["frames"] if all((f["methods"][n]["n_scored"] or 0) > 0 for n in names)]
+    out = {}
+    for n in names:
+        w = [f["methods"][n]["n_scored"] for f in frames]
+        tot = sum(w)
+        out[n] = (sum(f["methods"][n]["abs_rel"] * x for f, x in zip(frames, w)) / tot if tot else None,
+                  sum(f["methods"][n]["delta1"] * x for f, x in zip(frames, w)) / tot if tot else None)
+    return out
+
+
+def row(name, m, common=(None, None)):
     return (f"| {name} | {fmt(m['abs_rel'])} | {fmt(m['delta1'])} | {fmt(m.get('heldout'))} | {fmt(m['tge'])} | "
-            f"{fmt(m['coverage'], 3)} | {fmt(m.get('outage_coverage'), 3)} |")
+            f"{fmt(m['coverage'], 3)} | {fmt(m.get('outage_coverage'), 3)} | {fmt(common[0])} | {fmt(common[1])} |")
 
 
-HEAD = "| method | AbsRel | δ1 | held-out | TGE | coverage | outage coverage |\n|---|---:|---:|---:|---:|---:|---:|"
+HEAD = ("| method | AbsRel | δ1 | held-out | TGE | coverage | outage coverage | AbsRel, common frames | δ1, common frames |\n"
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|")
 
 
 def load(root: Path, key: str, prior: str, mode: str):
@@ -34,21 +50,21 @@ def load(root: Path, key: str, prior: str, mode: str):
 
 
 def bars(name: str, mode: str, m: dict) -> list[str]:
+    """The issue's bars for one run: RIDE against the baselines (the ablations are variants of
+    RIDE and are reported in Table 2, not counted as competitors)."""
     r, base = m["ride"], {b: m[b] for b in BASELINES if b in m}
     best_d1 = max(v["delta1"] for v in base.values())
     best_tge = min(v["tge"] for v in base.values())
-    others = {k: v for k, v in m.items() if k != "ride"}
-    out = [f"- {name}, {mode}: RIDE δ1 {r['delta1']:.4f} vs best other {max(v['delta1'] for v in others.values()):.4f} "
-           f"({'✓' if r['delta1'] > max(v['delta1'] for v in others.values()) else '✗'} best δ1); TGE {r['tge']:.4f} "
-           f"vs best other {min(v['tge'] for v in others.values()):.4f} ({'✓' if r['tge'] < min(v['tge'] for v in others.values()) else '✗'} best TGE); "
-           f"TGE {100 * (1 - r['tge'] / best_tge):.1f} % below the best baseline {best_tge:.4f} "
-           f"({'✓' if r['tge'] <= 0.7 * best_tge else '✗'} ≥ 30 %); best baseline δ1 {best_d1:.4f}"]
+    ok = lambda c: "✓" if c else "✗"
+    out = [f"- {name}, {mode}: δ1 {r['delta1']:.4f} vs best baseline {best_d1:.4f} ({ok(r['delta1'] > best_d1)}); "
+           f"TGE {r['tge']:.4f} vs best baseline {best_tge:.4f} ({ok(r['tge'] < best_tge)}), "
+           f"{100 * (1 - r['tge'] / best_tge):.1f} % below it ({ok(r['tge'] <= 0.7 * best_tge)} ≥ 30 %)"]
     if mode == "reloc":
-        worst = min(v["abs_rel"] for v in base.values())
-        out.append(f"  AbsRel {r['abs_rel']:.4f} vs lowest baseline {worst:.4f} ({'✓' if r['abs_rel'] < worst else '✗'} below every baseline)")
+        low = min(v["abs_rel"] for v in base.values())
+        out.append(f"  AbsRel {r['abs_rel']:.4f} vs lowest baseline {low:.4f} ({ok(r['abs_rel'] < low)} below every baseline)")
     if r.get("outage_coverage") is not None:
-        out.append(f"  outage coverage {r['outage_coverage']:.3f} ({'✓' if r['outage_coverage'] >= 0.95 else '✗'} ≥ 0.95); "
-                   f"baselines {max(v['outage_coverage'] for v in base.values()):.3f} (per-frame: none)")
+        out.append(f"  outage coverage {r['outage_coverage']:.3f} ({ok(r['outage_coverage'] >= 0.95)} ≥ 0.95); "
+                   f"baselines {max(v['outage_coverage'] for v in base.values()):.3f}")
     return out
 
 
@@ -61,11 +77,11 @@ def main() -> None:
             d = load(root, key, "fastdepth", mode)
             if d is None:
                 continue
-            m = d["methods"]
+            m, cf = d["methods"], common_frames(d)
             print(f"**{title}** ({d['config']['n_frames']} frames, outage {d['config']['outage']})\n\n{HEAD}")
             for n in ["ride"] + BASELINES:
                 if n in m:
-                    print(row(f"**{n}**" if n == "ride" else n, m[n]))
+                    print(row(f"**{n}**" if n == "ride" else n, m[n], cf[n]))
             print()
             checks += bars(title, mode, m)
         print(f"\n### Table 2 — ablations, {mode} anchors, FastDepth prior\n")
@@ -73,10 +89,11 @@ def main() -> None:
             d = load(root, key, "fastdepth", mode)
             if d is None:
                 continue
+            cf = common_frames(d)
             print(f"**{title}**\n\n{HEAD}")
             for n in ABLATIONS:
                 if n in d["methods"]:
-                    print(row(n, d["methods"][n]))
+                    print(row(n, d["methods"][n], cf[n]))
             print()
     print("\n### Table 3 — per prior backend, rgbd anchors, synthetic test seeds\n")
     for prior in ("map", "simulated"):
@@ -84,10 +101,11 @@ def main() -> None:
             d = load(root, key, prior, "rgbd")
             if d is None:
                 continue
+            cf = common_frames(d)
             print(f"**{title}, prior {d['prior']}**\n\n{HEAD}")
             for n in ["ride", "ride_no_state"] + BASELINES:
                 if n in d["methods"]:
-                    print(row(n, d["methods"][n]))
+                    print(row(n, d["methods"][n], cf[n]))
             print()
     print("\n### Bars\n")
     print("\n".join(checks))
