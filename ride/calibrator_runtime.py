@@ -35,6 +35,7 @@ import numpy as np
 
 from ride.errors import ConfigError, InvalidInputError, ModelUnavailableError
 from ride.flow import FlowResult
+from ride.onnx_session import open_session
 
 log = logging.getLogger(__name__)
 
@@ -209,30 +210,6 @@ def load_manifest(model_dir: str | Path) -> dict[str, Any]:
     return m
 
 
-def _open_session(onnx_path: Path, providers: tuple[str, ...], intra_op_threads: int):
-    try:
-        import onnxruntime as ort
-    except ImportError as e:
-        raise ModelUnavailableError(f"onnxruntime is not installed ({e}); it serves {onnx_path}") from None
-    available = ort.get_available_providers()
-    missing = [p for p in providers if p not in available]
-    if missing:
-        raise ModelUnavailableError(f"onnxruntime provider(s) {missing} unavailable for {onnx_path} "
-                                    f"(available: {available})")
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = intra_op_threads
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    try:
-        sess = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=list(providers))
-    except Exception as e:  # onnxruntime raises its own pybind exception types
-        raise ModelUnavailableError(f"{onnx_path} cannot be loaded by onnxruntime: {e}") from None
-    active = sess.get_providers()
-    lost = [p for p in providers if p not in active]
-    if lost:
-        raise ModelUnavailableError(f"onnxruntime did not enable {lost} for {onnx_path} (active: {active}); "
-                                    "refusing to fall back")
-    return sess
 
 
 def _shape_str(shape) -> list:
@@ -258,7 +235,7 @@ class CalibratorRuntime:
         self.width = self.manifest["working_size"]["width"]
         self.max_anchors = self.manifest["max_anchors"]
         self.working_size = (self.width, self.height)   # (W, H), the frame size the graph takes
-        self._session = _open_session(self.model_dir / ONNX_NAME, tuple(providers), intra_op_threads)
+        self._session = open_session(self.model_dir / ONNX_NAME, tuple(providers), intra_op_threads)
         self.providers = tuple(self._session.get_providers())
         self._specs = {e["name"]: (tuple(e["shape"]), _DTYPES[e["dtype"]]) for e in self.manifest["inputs"]}
         self._check_session()

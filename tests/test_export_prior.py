@@ -91,7 +91,7 @@ def test_parity_torch_vs_onnxruntime(exported, ckpt):
     img = cv2.GaussianBlur(rng.integers(0, 256, (120, 160, 3), dtype=np.uint8), (0, 0), 3)
     x = prior.preprocess(img)
     assert x.shape == (1, 3, *SIZE)
-    model = transformers.DepthAnythingForDepthEstimation.from_pretrained(ckpt).eval()
+    model = transformers.DepthAnythingForDepthEstimation.from_pretrained(ckpt, local_files_only=True).eval()
     with torch.no_grad():
         ref = model(pixel_values=torch.from_numpy(x)).predicted_depth.numpy()
     got = prior._session.run(["disparity"], {"image": x})[0]

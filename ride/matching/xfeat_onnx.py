@@ -27,6 +27,7 @@ from ride.errors import ConfigError, ModelUnavailableError
 from ride.matching.base import (Matches, MatcherConfig, detection_size, finish, in_mask, resize_image, to_full_res,
                                 to_gray, validate_pair)
 from ride.matching.xfeat import NMS_KERNEL, XFEAT_BLOCK_PX
+from ride.onnx_session import open_session
 
 log = logging.getLogger(__name__)
 
@@ -78,23 +79,7 @@ def load_manifest(onnx_path: Path) -> dict:
 
 
 def _open_session(onnx_path: Path, threads: int | None):
-    try:
-        import onnxruntime as ort
-    except ImportError as e:
-        raise ModelUnavailableError(f"onnxruntime is not installed ({e})") from None
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 0 if threads is None else threads  # 0 = onnxruntime's default
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    try:
-        sess = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=list(PROVIDERS))
-    except Exception as e:  # onnxruntime raises its own pybind exception types
-        raise ModelUnavailableError(f"XFeat ONNX artifact {onnx_path} cannot be loaded by onnxruntime: {e}") from None
-    got = sess.get_providers()
-    lost = [p for p in PROVIDERS if p not in got]
-    if lost:
-        raise ModelUnavailableError(f"onnxruntime did not enable {lost} for {onnx_path} (got {got}); "
-                                    "refusing to fall back")
+    sess = open_session(onnx_path, PROVIDERS, 0 if threads is None else threads)  # 0 = onnxruntime's default
     io = ([i.name for i in sess.get_inputs()], [o.name for o in sess.get_outputs()])
     if io != ([INPUT_NAME], list(OUTPUT_NAMES)):
         raise ModelUnavailableError(f"XFeat ONNX artifact {onnx_path}: graph inputs/outputs {io}, expected "
