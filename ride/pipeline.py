@@ -46,12 +46,15 @@ from ride.validation import validate_K, validate_pose, validate_rgb
 STATE_FORMAT = "ride.session_state"
 STATE_VERSION = 1
 PACKAGED_CALIBRATOR = Path(__file__).resolve().parent / "artifacts" / "calibrator"
+SERVING_RENDER_SCALE = 0.6
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PipelineConfig:
     """Per-runtime settings of the frame step."""
-    localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
+    # serving renders at 0.6 of the frame and upsamples for matching: on 640×480 ICL frames 196 vs 221 ms
+    # per frame with equal or better poses (docs/runtime.md); ride reloc eval keeps full-size renders
+    localizer: LocalizerConfig = field(default_factory=lambda: LocalizerConfig(render_scale=SERVING_RENDER_SCALE))
     flow: FlowConfig = field(default_factory=FlowConfig)
     cut_resets_flow: bool = True   # a detected cut (ride.flow.detect_cut) counts as missing flow
     overlap: bool = True           # run prior and flow beside relocalization when the prior does not need

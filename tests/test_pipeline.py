@@ -181,3 +181,14 @@ def test_overlapped_prior_and_flow_give_the_same_results(seq):
     for a, b in zip(*outs):
         _same(a, b)
     assert outs[0][-1].flow_used and outs[0][-1].scale_initialised
+
+
+def test_serving_renders_at_a_reduced_scale_and_the_scale_is_validated():
+    from ride.errors import ConfigError
+    from ride.pipeline import SERVING_RENDER_SCALE, PipelineConfig
+    from ride.reloc import LocalizerConfig
+    assert PipelineConfig().localizer.render_scale == SERVING_RENDER_SCALE < 1.0
+    assert LocalizerConfig().render_scale == 1.0
+    for bad in (0.1, 1.5):
+        with pytest.raises(ConfigError, match="render_scale"):
+            LocalizerConfig(render_scale=bad)

@@ -8,11 +8,12 @@ import enum
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from ride.errors import ConfigError
 from ride.gaussians import GaussianMap
-from ride.geometry import invert_pose, pose_error
+from ride.geometry import invert_pose, pose_error, scale_intrinsics
 from ride.reloc.anchors import AnchorConfig, Anchors, select_anchors
 from ride.reloc.pnp import PnPConfig, PoseQuality, pose_quality, solve_pnp
 from ride.renderer import RenderConfig, render
@@ -40,6 +41,8 @@ class LocalizerConfig:
     max_jump_deg: float = 15.0         # refined vs coarse rotation
     max_position_std_m: float = 0.10   # largest positional σ from the covariance: above is DEGENERATE
     second_pass: bool = False          # render again at the refined pose and re-match
+    render_scale: float = 1.0          # render at this share of the query size, upsampled for matching
+                                       # (the matcher detects at ≤ 480 px anyway; the render scales with pixels)
 
     def __post_init__(self) -> None:
         if not 0 < self.surface_alpha_min < 1:
@@ -48,6 +51,8 @@ class LocalizerConfig:
             raise ConfigError("reloc.edge_rel_depth, max_jump_m and max_jump_deg must be > 0")
         if self.min_matches < 4 or self.max_position_std_m <= 0:
             raise ConfigError("reloc.min_matches must be ≥ 4 and max_position_std_m > 0")
+        if not 0.25 <= self.render_scale <= 1.0:
+            raise ConfigError(f"reloc.render_scale must be in [0.25, 1], got {self.render_scale}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,18 +120,34 @@ def relocalize(image: np.ndarray,        # [H, W, 3] uint8 RGB query
     return res
 
 
+def _render_at(gmap: GaussianMap, T_cw: np.ndarray, K: np.ndarray, W: int, H: int, config: LocalizerConfig,
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The render at the query size W×H: (uint8 RGB, depth m, alpha). With ``render_scale`` < 1
+    it is rendered at the scaled size and upsampled (RGB and alpha bilinear, depth nearest so
+    that no depth is invented across an edge)."""
+    s = config.render_scale
+    w, h = (W, H) if s == 1.0 else (max(16, int(round(W * s))), max(16, int(round(H * s))))
+    Kr = K if (w, h) == (W, H) else scale_intrinsics(K, w / W, h / H)
+    ren = render(gmap, T_cw, Kr, w, h, config=config.render)
+    rgb = (ren.rgb * 255.0 + 0.5).astype(np.uint8)
+    if (w, h) == (W, H):
+        return rgb, ren.depth, ren.alpha
+    return (cv2.resize(rgb, (W, H), interpolation=cv2.INTER_LINEAR),
+            cv2.resize(ren.depth, (W, H), interpolation=cv2.INTER_NEAREST),
+            cv2.resize(ren.alpha, (W, H), interpolation=cv2.INTER_LINEAR))
+
+
 def _one_pass(image, T_cw_render, T_cw_coarse, gmap, K, matcher, config) -> RelocResult:
     H, W = image.shape[:2]
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    ren = render(gmap, T_cw_render, K, W, H, config=config.render)
-    render_rgb = (ren.rgb * 255.0 + 0.5).astype(np.uint8)
-    mask = (ren.alpha > config.surface_alpha_min) & (ren.depth > 0)
+    render_rgb, depth_r, alpha_r = _render_at(gmap, T_cw_render, K, W, H, config)
+    mask = (alpha_r > config.surface_alpha_min) & (depth_r > 0)
     t1 = time.perf_counter()
     m = matcher.match(image, render_rgb, mask)
     t2 = time.perf_counter()
     timings["render"], timings["match"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3
-    p_w, valid = lift_matches(m.uv_render, ren.depth, K, invert_pose(T_cw_render), config.edge_rel_depth)
+    p_w, valid = lift_matches(m.uv_render, depth_r, K, invert_pose(T_cw_render), config.edge_rel_depth)
     uv, p_w, score = m.uv_query[valid].astype(np.float64), p_w[valid], m.scores[valid]
     timings["pnp"] = 0.0
     if len(uv) < config.min_matches:
