@@ -28,13 +28,10 @@ set that torch.topk and ONNX TopK resolve differently, so on such frames η is c
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import sys
-import warnings
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -53,6 +50,8 @@ from models.train import load_checkpoint
 from ride.calibrator_runtime import (INPUT_NAMES, MANIFEST_FORMAT_VERSION, MANIFEST_NAME, ONNX_NAME, OUTPUT_NAMES,
                                      STATE_FIELDS)
 from ride.errors import ConfigError, RideError
+from ride.onnx_session import file_sha256
+from export._quiet import quiet_exporter
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +60,6 @@ DEFAULT_OPSET = 18
 EXPORTER = "torch.onnx.export(dynamo=True)"
 CHAIN_FRAMES = 10       # frames of the export-time chain check
 REL_FLOOR = 1e-3        # max_rel is reported over elements at least this large (m, nepers, units)
-_NOISY_LOGGERS = ("onnxscript", "onnx_ir", "torch.onnx")
 
 # (rtol, atol) per output: ok where |onnx − torch| ≤ atol + rtol·|torch|, everywhere. Both
 # runtimes compute in float32 but sum convolutions and reductions in different orders; measured
@@ -288,20 +286,6 @@ def measure_parity(model: RideCalibrator, session: Any, H: int, W: int, M: int, 
 
 # ------------------------------------------------------------------ export
 
-@contextmanager
-def _quiet_exporter() -> Iterator[None]:
-    """Silence the exporter's per-pass logs and warnings for the duration of one export."""
-    loggers = [logging.getLogger(n) for n in _NOISY_LOGGERS]
-    levels = [lg.level for lg in loggers]
-    try:
-        for lg in loggers:
-            lg.setLevel(logging.ERROR)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")   # the fixed size is intended; see the module docstring
-            yield
-    finally:
-        for lg, level in zip(loggers, levels):
-            lg.setLevel(level)
 
 
 def _load(model_or_checkpoint: RideCalibrator | str | Path) -> tuple[RideCalibrator, dict[str, Any]]:
@@ -336,14 +320,11 @@ def _io_entries(values: Sequence[Any]) -> list[dict[str, Any]]:
     return out
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
 
 def _export_graph(model: RideCalibrator, path: Path, H: int, W: int, M: int, opset: int) -> onnx.ModelProto:
     """torch.onnx.export of ``CalibratorStep`` at the fixed size to ``path``; returns the checked proto."""
     example = onnx_feeds(random_frame(0, H, W, M, flow=True), random_state(0, model, H, W, initialised=True))
-    with _quiet_exporter(), torch.inference_mode(False), torch.no_grad():
+    with quiet_exporter(), torch.inference_mode(False), torch.no_grad():
         program = torch.onnx.export(CalibratorStep(model).eval(), tuple(torch.from_numpy(a) for a in example.values()),
                                     input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
                                     opset_version=opset, dynamo=True, external_data=False, verbose=False)
@@ -392,7 +373,7 @@ def export_calibrator(model_or_checkpoint: RideCalibrator | str | Path, out_dir:
         "inputs": inputs,
         "outputs": outputs,
         "checkpoint": checkpoint,
-        "onnx_sha256": _sha256(onnx_path),
+        "onnx_sha256": file_sha256(onnx_path),
         "parity": {"tolerances": {k: {"rtol": r, "atol": a} for k, (r, a) in TOLERANCES.items()},
                    "random_frames": {k: d.as_dict() for k, d in parity["random"].items()},
                    f"chain_{CHAIN_FRAMES}_frames": {k: d.as_dict() for k, d in parity["chain"].items()}},

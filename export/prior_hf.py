@@ -14,9 +14,6 @@ from __future__ import annotations
 import json
 import logging
 import time
-import warnings
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +21,9 @@ from typing import Any
 import numpy as np
 
 from ride.errors import ConfigError, ModelUnavailableError, RideError
-from ride.prior.onnx_prior import SIDECAR_FORMAT_VERSION, _sha256, parse_sidecar
+from ride.prior.onnx_prior import SIDECAR_FORMAT_VERSION, parse_sidecar
+from ride.onnx_session import file_sha256
+from export._quiet import quiet_exporter
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +44,6 @@ PARITY_REL_TOL = 1e-4
 _VIT_NAMES = {384: "ViT-S", 768: "ViT-B", 1024: "ViT-L", 1536: "ViT-G"}  # DINOv2 hidden size → name
 # the torch.export-based exporter logs every graph rewrite at INFO (and absent torchvision ops at
 # WARNING); the export's own result is logged here instead
-_NOISY_LOGGERS = ("onnxscript", "onnx_ir", "torch.onnx")
 _OUTPUT_KIND = {"relative": "disparity", "metric": "depth"}  # depth_estimation_type → sidecar output
 
 
@@ -139,21 +137,6 @@ def _graph(model: Any, torch: Any) -> Any:
     return DepthAnythingGraph().eval()
 
 
-@contextmanager
-def _quiet_exporter() -> Iterator[None]:
-    """Silence the exporter's per-pass logs and warnings for the duration of one export."""
-    loggers = [logging.getLogger(n) for n in _NOISY_LOGGERS]
-    levels = [lg.level for lg in loggers]
-    try:
-        for lg in loggers:
-            lg.setLevel(logging.ERROR)
-        with warnings.catch_warnings():
-            # the fixed input size is intended: size-dependent branches are resolved at export
-            warnings.simplefilter("ignore")
-            yield
-    finally:
-        for lg, level in zip(loggers, levels):
-            lg.setLevel(level)
 
 
 def _describe(cfg: Any, src: Path) -> str:
@@ -205,7 +188,7 @@ def export_hf_depth_anything(src: str | Path, out_dir: str | Path, *, name: str 
     out_dir.mkdir(parents=True, exist_ok=True)
     onnx_path = out_dir / f"{name}.onnx"
     x = np.random.default_rng(0).standard_normal((1, 3, h, w)).astype(np.float32)  # ≈ a normalised image
-    with _quiet_exporter():
+    with quiet_exporter():
         torch.onnx.export(graph, (torch.from_numpy(x),), str(onnx_path), input_names=[INPUT_NAME],
                           output_names=[output_name], opset_version=opset, dynamo=True,
                           external_data=False, verbose=False)
@@ -220,9 +203,9 @@ def export_hf_depth_anything(src: str | Path, out_dir: str | Path, *, name: str 
         "format_version": SIDECAR_FORMAT_VERSION,
         "description": _describe(cfg, src),
         "provenance": (f"ride export prior --from {SOURCE_KIND} {src.resolve()} (weights {weights.name} sha256 "
-                       f"{_sha256(weights)}); transformers {transformers.__version__}, torch {torch.__version__}, "
+                       f"{file_sha256(weights)}); transformers {transformers.__version__}, torch {torch.__version__}, "
                        f"opset {opset}, input [1, 3, {h}, {w}] float32"),
-        "sha256": _sha256(onnx_path),
+        "sha256": file_sha256(onnx_path),
         "input_name": INPUT_NAME,
         "output_name": output_name,
         "input_size": [h, w],

@@ -23,7 +23,6 @@ serves any number of sessions.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import struct
@@ -35,7 +34,7 @@ import numpy as np
 
 from ride.errors import ConfigError, InvalidInputError, ModelUnavailableError
 from ride.flow import FlowResult
-from ride.onnx_session import open_session
+from ride.onnx_session import file_sha256, open_session
 
 log = logging.getLogger(__name__)
 
@@ -163,13 +162,6 @@ class CalibratorResult:
     delta_tmp: np.ndarray
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
 
 def load_manifest(model_dir: str | Path) -> dict[str, Any]:
     """Read and validate ``model_dir/manifest.json`` against ``model_dir/calibrator.onnx``
@@ -203,7 +195,7 @@ def load_manifest(model_dir: str | Path) -> dict[str, Any]:
             or not isinstance(n_anchors, int) or n_anchors < 1):
         raise ConfigError(f"{path}: working_size must be {{height, width}} multiples of 16 and max_anchors an "
                           f"int >= 1; got {size!r}, {n_anchors!r}")
-    digest = _sha256(onnx_path)
+    digest = file_sha256(onnx_path)
     if digest != m["onnx_sha256"]:
         raise ConfigError(f"{path}: onnx_sha256 {str(m['onnx_sha256'])[:12]}… does not match {onnx_path} "
                           f"(sha256 {digest[:12]}…); the graph and its manifest come from different exports")

@@ -1,12 +1,23 @@
-"""One way to open an onnxruntime session for the core's graphs: providers chosen explicitly and
+"""Shared pieces for the ONNX artifacts the core serves: their file hash, and one way to open an
+onnxruntime session for them: providers chosen explicitly and
 checked against what onnxruntime actually enabled (no silent CPU fallback), intra-op threads
 set, inter-op 1, sequential execution. onnxruntime is imported here, on first use."""
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 from ride.errors import ModelUnavailableError
+
+
+def file_sha256(path: Path) -> str:
+    """Hex sha256 of a file, read in 1 MiB chunks (artifacts and their manifests/sidecars)."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def open_session(onnx_path: Path, providers: tuple[str, ...], intra_op_threads: int):

@@ -17,7 +17,8 @@ from shared_paths import shared_path
 from ride.cli import main
 from ride.errors import ConfigError, ModelUnavailableError
 from ride.prior import make_prior
-from ride.prior.onnx_prior import OnnxPrior, _sha256, load_sidecar
+from ride.prior.onnx_prior import OnnxPrior, load_sidecar
+from ride.onnx_session import file_sha256
 
 transformers = pytest.importorskip("transformers", reason="the export needs transformers (pip install '.[export]')")
 torch = pytest.importorskip("torch", reason="the export needs torch (pip install '.[export]')")
@@ -64,7 +65,7 @@ def test_files_and_sidecar(exported, ckpt):
     assert (sc.input_name, sc.output_name, sc.output) == ("image", "disparity", "disparity")
     assert sc.input_size == SIZE and sc.layout == "nchw" and sc.batch_dims == 1 and sc.state == ()
     assert sc.mean == (0.485, 0.456, 0.406) and sc.std == (0.229, 0.224, 0.225)  # on [0, 1] RGB
-    assert sc.sha256 == _sha256(exported.onnx_path)
+    assert sc.sha256 == file_sha256(exported.onnx_path)
     d = json.loads(exported.sidecar_path.read_text())
     assert d["format_version"] == 1
     assert "Depth Anything (relative)" in d["description"] and "hidden 32, 2 layers, 2 heads" in d["description"]

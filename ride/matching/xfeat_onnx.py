@@ -15,7 +15,6 @@ tests/test_xfeat_onnx.py compares the two.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 from pathlib import Path
@@ -27,7 +26,7 @@ from ride.errors import ConfigError, ModelUnavailableError
 from ride.matching.base import (Matches, MatcherConfig, detection_size, finish, in_mask, resize_image, to_full_res,
                                 to_gray, validate_pair)
 from ride.matching.xfeat import NMS_KERNEL, XFEAT_BLOCK_PX
-from ride.onnx_session import open_session
+from ride.onnx_session import file_sha256, open_session
 
 log = logging.getLogger(__name__)
 
@@ -39,13 +38,6 @@ OUTPUT_NAMES = ("descriptors", "heatmap", "reliability")
 PROVIDERS = ("CPUExecutionProvider",)
 DESCRIPTOR_DIM = 64
 
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def load_manifest(onnx_path: Path) -> dict:
@@ -70,7 +62,7 @@ def load_manifest(onnx_path: Path) -> dict:
     if names != ([INPUT_NAME], list(OUTPUT_NAMES)):
         raise ModelUnavailableError(f"XFeat ONNX manifest {side}: inputs/outputs {names}, expected "
                                     f"{[INPUT_NAME]} / {list(OUTPUT_NAMES)}")
-    digest = _sha256(onnx_path)
+    digest = file_sha256(onnx_path)
     if digest != manifest.get("sha256"):
         want = str(manifest.get("sha256"))[:16]
         raise ModelUnavailableError(f"XFeat ONNX artifact {onnx_path} does not match its manifest {side}: sha256 "

@@ -16,7 +16,6 @@ that onnxruntime does not deliver is an error, never a quiet fallback to CPU.
 from __future__ import annotations
 
 import difflib
-import hashlib
 import json
 import logging
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ import numpy as np
 from ride.errors import ConfigError, InvalidInputError, ModelUnavailableError
 from ride.prior.base import FrameContext, PriorOutput, PriorState, check_options, make_output
 from ride.validation import validate_rgb
+from ride.onnx_session import file_sha256
 
 log = logging.getLogger(__name__)
 
@@ -230,13 +230,6 @@ def find_sidecar(model_path: Path) -> Path:
                       "(see docs/prior.md for the schema)")
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
 
 def upsample_bilinear(x: np.ndarray,      # [h, w] float
                       valid: np.ndarray,  # [h, w] bool
@@ -268,7 +261,7 @@ class OnnxPrior:
             raise ModelUnavailableError(f"prior model {self.model_path} does not exist")
         side_path = Path(sidecar) if sidecar is not None else find_sidecar(self.model_path)
         self.sidecar = load_sidecar(side_path)
-        if self.sidecar.sha256 is not None and _sha256(self.model_path) != self.sidecar.sha256:
+        if self.sidecar.sha256 is not None and file_sha256(self.model_path) != self.sidecar.sha256:
             raise ConfigError(f"sidecar {side_path} is for a different model (sha256 {self.sidecar.sha256[:12]}…), "
                               f"not {self.model_path}")
         self.name = f"onnx:{self.model_path.stem}"
