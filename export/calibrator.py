@@ -76,6 +76,7 @@ TOLERANCES: dict[str, tuple[float, float]] = {
     "depth": _DEPTH_TOL, "alpha_global": _NEPER_TOL, "alpha_obs": _NEPER_TOL, "drift": _NEPER_TOL,
     "delta_sp": _NEPER_TOL, "delta_tmp": _NEPER_TOL, "gain": _UNIT_TOL, "eta": _UNIT_TOL, "gate": _UNIT_TOL,
     "state_out_alpha_global": _NEPER_TOL, "state_out_hidden": _UNIT_TOL,
+    "state_out_depth_prev": (1e-4, 1e-5),  # (share, share · mean log D): log depth of order 1 nepers
     "state_out_g_prev": (1e-4, 1e-6),   # GAP(F¹): unbounded ReLU features of order 0.1–1
 }
 TIE_ETA_TOL = (0.0, 1e-3)       # η on a frame with a k-NN tie (knn_ties): 1.5e-4 measured, 6× margin
@@ -91,10 +92,11 @@ class CalibratorStep(nn.Module):
     def forward(self, image: Tensor, prior: Tensor, floor_mask: Tensor, uv: Tensor, z: Tensor, pad: Tensor,
                 flow_backward: Tensor, flow_confidence: Tensor, flow_in_bounds: Tensor,
                 state_alpha_global: Tensor, state_initialised: Tensor, state_g_prev: Tensor, state_hidden: Tensor,
-                state_has_prev: Tensor) -> tuple[Tensor, ...]:
+                state_has_prev: Tensor, state_depth_prev: Tensor) -> tuple[Tensor, ...]:
         x = CalibratorInputs(image, prior, floor_mask, uv, z, pad,
                              FlowInputs(flow_backward, flow_confidence, flow_in_bounds))
-        s = CalibratorState(state_alpha_global, state_initialised, state_g_prev, state_hidden, state_has_prev)
+        s = CalibratorState(state_alpha_global, state_initialised, state_g_prev, state_hidden, state_has_prev,
+                            state_depth_prev)
         out, new = self.calibrator.step(x, s)
         return tuple(flat_outputs(out, new).values())
 
@@ -171,7 +173,9 @@ def random_state(seed: int, model: RideCalibrator, H: int, W: int, *, initialise
     return CalibratorState(alpha_global=torch.tensor([0.6]), initialised=torch.tensor([True]),
                            g_prev=torch.rand(1, s.g_prev.shape[1], generator=g),
                            hidden=torch.tanh(torch.randn(s.hidden.shape, generator=g)),
-                           has_prev=torch.tensor([True]))
+                           has_prev=torch.tensor([True]),
+                           depth_prev=torch.stack([share := torch.rand(s.hidden.shape[-2:], generator=g),
+                                                   share * (0.3 + torch.rand(share.shape, generator=g))])[None])
 
 
 # ------------------------------------------------------------------ parity

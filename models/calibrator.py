@@ -27,7 +27,7 @@ from models.reliability import NEIGHBOURS, AnchorReliability, anchor_residuals
 from models.scale_memory import GlobalScaleMemory, cauchy_weights, scale_from_weights, support_stats
 from models.spatial import N_PROMPTS, SpatialDecoder, anchor_prompts
 from models.state import G_CHANNELS, HIDDEN_CHANNELS, TEMPORAL_STRIDE, CalibratorState, init_state
-from models.temporal import FlowInputs, TemporalModule
+from models.temporal import FlowInputs, TemporalModule, pool_depth
 from ride.calibration.scale import MAD_EPS, MIN_SCALE_ANCHORS
 from ride.errors import ConfigError, InvalidInputError
 
@@ -36,7 +36,7 @@ IMAGE_MULTIPLE = 16   # F³ is at stride 16: H and W must be multiples of it
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class CalibratorConfig:
-    """Sizes of the calibrator's modules (defaults: 44,639 parameters, docs/models.md)."""
+    """Sizes of the calibrator's modules (defaults: 45,504 parameters, docs/models.md)."""
     encoder_channels: tuple[int, int, int] = (G_CHANNELS, 24, 32)  # F¹, F², F³ (g_t = GAP(F¹))
     stem_channels: int = 16
     reliability_hidden: int = 32
@@ -169,10 +169,14 @@ class RideCalibrator(nn.Module):
                                  tuple(f1.shape[-2:]), p_anchor=res.p, log_prior=log_p)
         q_sp, delta_sp = self.spatial(prompts, log_prior, (f1, f2, f3))                   # Eq. 10
         hw8 = tuple(f2.shape[-2:])
-        tmp = self.temporal(state.hidden, state.has_prev, x.flow, f2, F.adaptive_avg_pool2d(log_prior, hw8),
-                            F.avg_pool2d(prompts, 2), upd.alpha_global, F.avg_pool2d(q_sp, 2), (H, W))  # Eq. 13–14
+        base = log_p + upd.alpha_global.view(B, 1, 1, 1) + delta_sp                       # before δ_tmp
+        live_share = F.adaptive_avg_pool2d(live.to(base.dtype), hw8)
+        current = F.adaptive_avg_pool2d(torch.where(live, base, 0.0), hw8) / live_share.clamp_min(1e-3)
+        tmp = self.temporal(state.hidden, state.has_prev, state.depth_prev, current, x.flow, f2,
+                            F.adaptive_avg_pool2d(log_prior, hw8), F.avg_pool2d(prompts, 2), upd.alpha_global,
+                            F.avg_pool2d(q_sp, 2), (H, W))                                  # Eq. 13–14
 
-        log_depth = log_p + upd.alpha_global.view(B, 1, 1, 1) + delta_sp + tmp.delta_tmp  # Eq. 15
+        log_depth = base + tmp.delta_tmp                                                  # Eq. 15
         valid = upd.initialised.view(B, 1, 1, 1) & live & torch.isfinite(log_depth)
         depth = torch.where(valid, torch.exp(torch.where(valid, log_depth, 0.0)), 0.0)
 
@@ -180,5 +184,6 @@ class RideCalibrator(nn.Module):
                                 obs_valid=obs_valid, gain=upd.gain, drift=upd.drift, eta=eta[:, :M],
                                 anchor_valid=res.valid[:, :M], delta_sp=delta_sp, delta_tmp=tmp.delta_tmp, gate=tmp.gate)
         new_state = CalibratorState(alpha_global=upd.alpha_global, initialised=upd.initialised, g_prev=g_t,
-                                    hidden=tmp.hidden, has_prev=torch.ones_like(state.has_prev))
+                                    hidden=tmp.hidden, has_prev=torch.ones_like(state.has_prev),
+                                    depth_prev=pool_depth(log_depth, valid, hw8))
         return out, new_state

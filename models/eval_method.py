@@ -7,7 +7,7 @@ decoder" baseline and the ablations of its Table 2.
 | ``ride`` | nothing: the full causal step, state carried |
 | ``ride_no_state`` | the state is reset every frame (no carry-over) |
 | ``robust_scale_spatial`` | per frame: α_obs (Eq. 7) + δ_sp (Eq. 10), no memory, no δ_tmp |
-| ``ride_shuffled_history`` | H_{t−1} is the ConvGRU state after a random earlier frame (seeded), not t−1 |
+| ``ride_shuffled_history`` | the history (ConvGRU state H_{t−1} and the pooled D_{t−1}) is that after a random earlier frame (seeded), not t−1 |
 | ``ride_shuffled_flow`` | b_t, c_t, m_b are those of a random other frame pair of the route (seeded) |
 | ``ride_no_flow_conf`` | c_t = m_b: the flow's confidence (Eq. 12) is replaced by its in-bounds mask |
 
@@ -45,7 +45,7 @@ class RideMethod:
     def reset(self) -> None:
         self.state: CalibratorState | None = None
         self.rng = np.random.default_rng(ABLATION_SEED)
-        self.hidden_seen: list[torch.Tensor] = []   # ConvGRU states after each frame (shuffled_history)
+        self.hidden_seen: list[tuple[torch.Tensor, torch.Tensor]] = []  # (hidden, depth_prev) after each frame
         self.flows_seen: list[FlowInputs] = []      # flows of the route so far (shuffled_flow)
 
     def _flow(self, fi: FrameInputs, h: int, w: int) -> FlowInputs | None:
@@ -85,12 +85,12 @@ class RideMethod:
             self.state = self.calibrator.init_state(1, h, w)
         elif self.variant == "shuffled_history" and len(self.hidden_seen) > 1:
             k = int(self.rng.integers(len(self.hidden_seen) - 1))   # any earlier frame but t−1
-            s = self.state
-            self.state = CalibratorState(s.alpha_global, s.initialised, s.g_prev, self.hidden_seen[k], s.has_prev)
+            s, (hidden, depth_prev) = self.state, self.hidden_seen[k]
+            self.state = CalibratorState(s.alpha_global, s.initialised, s.g_prev, hidden, s.has_prev, depth_prev)
         with torch.inference_mode():
             out, self.state = self.calibrator.step(self._inputs(fi, h, w), self.state)
         if self.variant == "shuffled_history":
-            self.hidden_seen.append(self.state.hidden)
+            self.hidden_seen.append((self.state.hidden, self.state.depth_prev))
         d = out.depth[0, 0]
         if self.variant == "spatial_only":   # fresh state: α_global = α_obs; drop δ_tmp
             d = torch.where(out.valid[0, 0], d * torch.exp(-out.delta_tmp[0, 0]), 0.0)

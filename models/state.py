@@ -6,9 +6,13 @@
     g_prev       [B, Cg]      GAP(F¹_{t−1}) for the drift network (Eq. 8)
     hidden       [B, C, h, w] ConvGRU state H_{t−1} at the temporal resolution (Eq. 13)
     has_prev     [B] bool     g_prev and hidden hold a real previous frame (False on a route's first frame)
+    depth_prev   [B, 2, h, w] the previous output D_{t−1} at the temporal resolution, for the temporal
+                              module's depth-history cue (models/temporal.py): channel 0 = share of
+                              each stride-8 cell with valid depth, channel 1 = share · (mean log D
+                              over the cell's valid pixels); zeros while the depth is not valid
 
 At 320×240 with the default sizes (C = 16 at stride 8: 40×30) one session's state is
-16·30·40·4 + 16·4 + 4 + 2 = 76,870 bytes (``nbytes``).
+16·30·40·4 + 16·4 + 4 + 2 + 2·30·40·4 = 86,470 bytes (``nbytes``).
 """
 
 from __future__ import annotations
@@ -34,12 +38,14 @@ class CalibratorState:
     g_prev: Tensor        # [B, Cg] float32
     hidden: Tensor        # [B, C, h, w] float32
     has_prev: Tensor      # [B] bool
+    depth_prev: Tensor    # [B, 2, h, w] float32
 
     def __post_init__(self) -> None:
         B = self.alpha_global.shape[0] if self.alpha_global.ndim == 1 else -1
         ok = (self.alpha_global.ndim == 1 and self.initialised.shape == (B,) and self.has_prev.shape == (B,)
               and self.g_prev.ndim == 2 and self.g_prev.shape[0] == B
               and self.hidden.ndim == 4 and self.hidden.shape[0] == B
+              and self.depth_prev.shape == (B, 2) + tuple(self.hidden.shape[-2:])
               and self.initialised.dtype == torch.bool and self.has_prev.dtype == torch.bool)
         if not ok:
             raise InvalidInputError(
@@ -81,4 +87,5 @@ def init_state(B: int, H: int, W: int, *,
         g_prev=torch.zeros(B, g_channels, device=device),
         hidden=torch.zeros(B, hidden_channels, H // stride, W // stride, device=device),
         has_prev=torch.zeros(B, dtype=torch.bool, device=device),
+        depth_prev=torch.zeros(B, 2, H // stride, W // stride, device=device),
     )

@@ -11,6 +11,16 @@ The proposal is bounded before upsampling, v = g · 0.3 tanh q_tmp at stride 8, 
 "guided" upsampling U is a learned convex 2× upsampling (RAFT-style: softmax weights over the
 3×3 low-res neighbourhood, predicted from H_t) to stride 4, then bilinear to H×W. Both are
 convex combinations, so |δ_tmp| ≤ max |v| < 0.3 holds pixelwise.
+
+Depth-history cue (our addition to the GRU's "aligned history", recorded in docs/models.md):
+the state also carries the previous output D_{t−1} at stride 8 (``CalibratorState.depth_prev``:
+valid share s and s · mean log D per cell). ``depth_history_cue`` warps both by b_t (normalised
+convolution: warp(s · m) / warp(s)), and compares the aligned previous log depth with the current
+estimate before δ_tmp, ρ = clip(B(log D_{t−1}) − (log P + α_global + δ_sp), ±0.5), weighted by
+ω = c_t · m_b · warp(s). ρω and ω enter the GRU, and ρω / 0.3 is added to q_tmp through a learned
+scalar (initialised to 1): at initialisation the proposal is the flow-aligned previous depth,
+v ≈ g · ρω, and the gate g (utility head) decides per cell how much of it to keep. Without flow,
+on a route's first frame or before the depth is valid, ω = 0 and the cue vanishes.
 """
 
 from __future__ import annotations
@@ -25,6 +35,8 @@ from models.spatial import N_PROMPTS
 
 TEMPORAL_BOUND = 0.3   # Eq. 14
 UPSAMPLE = 2           # learned convex upsampling factor (stride 8 → 4)
+HISTORY_CLIP = 0.5     # |ρ| bound of the depth-history cue, nepers
+HISTORY_CHANNELS = 2   # depth_prev: (valid share, share · mean log D)
 
 
 def resize_flow(flow: Tensor, out_hw: tuple[int, int]) -> Tensor:
@@ -79,6 +91,34 @@ def convex_upsample(x: Tensor,      # [B, 1, h, w]
     return up.permute(0, 1, 4, 2, 5, 3).reshape(B, 1, s * h, s * w)
 
 
+def pool_depth(log_depth: Tensor,  # [B, 1, H, W] log D_t (any value where not valid)
+               valid: Tensor,      # [B, 1, H, W] bool
+               hw: tuple[int, int],
+               ) -> Tensor:
+    """``depth_prev`` of the next state: [B, 2, h, w] = (valid share s, s · mean log D over the
+    valid pixels) per cell, both area averages, so zeros where nothing is valid."""
+    v = valid.to(log_depth.dtype)
+    return torch.cat([F.adaptive_avg_pool2d(v, hw), F.adaptive_avg_pool2d(torch.where(valid, log_depth, 0.0), hw)], 1)
+
+
+def depth_history_cue(depth_prev: Tensor,  # [B, 2, h, w] state (pool_depth of D_{t−1})
+                      backward: Tensor,    # [B, 2, H, W] px, b_t at full resolution
+                      confidence: Tensor,  # [B, 1, H, W] c_t
+                      current: Tensor,     # [B, 1, h, w] log P + α_global + δ_sp at h×w
+                      ) -> tuple[Tensor, Tensor]:
+    """(ρ, ω) [B, 1, h, w] each, module docstring: the flow-aligned previous log depth minus the
+    current estimate, clipped, and its weight in [0, 1]."""
+    hw = depth_prev.shape[-2:]
+    b = resize_flow(backward, hw)
+    c = F.adaptive_avg_pool2d(confidence, hw)
+    share, weighted = warp(depth_prev, b).chunk(2, 1)
+    prev = weighted / share.clamp_min(1e-3)
+    omega = (c * in_bounds(b).to(c.dtype) * share).clamp(0.0, 1.0)
+    omega = torch.where(share > 1e-3, omega, 0.0)
+    rho = torch.where(omega > 0, (prev - current).clamp(-HISTORY_CLIP, HISTORY_CLIP), 0.0)
+    return rho, omega
+
+
 class FlowInputs(NamedTuple):
     """Current-to-previous flow of frame t at full resolution."""
     backward: Tensor    # [B, 2, H, W] px, b_t
@@ -109,17 +149,21 @@ class ConvGRU(nn.Module):
 
 
 class TemporalModule(nn.Module):
-    """Eq. 13–14 at stride 8. GRU inputs: F², log P, anchor prompts, α_global, q_sp, c_t, m_b."""
+    """Eq. 13–14 at stride 8. GRU inputs: F², log P, anchor prompts, α_global, q_sp, c_t, m_b and
+    the depth-history cue ρω, ω (module docstring)."""
 
     def __init__(self, feat_channels: int = 24, n_prompts: int = N_PROMPTS, hidden: int = 16):
         super().__init__()
         self.hidden = hidden
-        self.gru = ConvGRU(feat_channels + 1 + n_prompts + 1 + 1 + 2, hidden)
+        self.gru = ConvGRU(feat_channels + 1 + n_prompts + 1 + 1 + 2 + 2, hidden)
         self.heads = nn.Conv2d(hidden, 2, 3, padding=1)                       # q_tmp, gate logit
         self.up_mask = nn.Conv2d(hidden, 9 * UPSAMPLE ** 2, 3, padding=1)
+        self.history_skip = nn.Parameter(torch.ones(()))                      # ρω / 0.3 into q_tmp
 
     def forward(self, hidden_prev: Tensor,     # [B, C, h, w] H_{t−1} (state)
                 has_prev: Tensor,             # [B] bool (state)
+                depth_prev: Tensor,           # [B, 2, h, w] pooled D_{t−1} (state)
+                current: Tensor,              # [B, 1, h, w] log P + α_global + δ_sp at h×w
                 flow: FlowInputs | None,      # None = missing flow: the warped history is zero
                 f2: Tensor,                   # [B, c2, h, w] F²
                 log_prior: Tensor,            # [B, 1, h, w] normalised log P at h×w
@@ -132,15 +176,20 @@ class TemporalModule(nn.Module):
         if flow is None:
             aligned = torch.zeros_like(hidden_prev)
             cues = hidden_prev.new_zeros(B, 2, h, w)
+            rho_w = omega = hidden_prev.new_zeros(B, 1, h, w)
         else:
             aligned = align_history(hidden_prev, flow.backward, flow.confidence)
             cues = torch.cat([F.adaptive_avg_pool2d(flow.confidence, (h, w)),
                               F.adaptive_avg_pool2d(flow.in_bounds.to(f2.dtype), (h, w))], 1)
-        aligned = aligned * has_prev.to(aligned.dtype).view(B, 1, 1, 1)
+            rho, omega = depth_history_cue(depth_prev, flow.backward, flow.confidence, current)
+            rho_w = rho * omega
+        prev_ok = has_prev.to(aligned.dtype).view(B, 1, 1, 1)
+        aligned, rho_w, omega = aligned * prev_ok, rho_w * prev_ok, omega * prev_ok
         a = alpha_global.view(B, 1, 1, 1).expand(B, 1, h, w)
-        x = torch.cat([f2, log_prior, prompts, a, q_sp, cues], 1)
+        x = torch.cat([f2, log_prior, prompts, a, q_sp, cues, rho_w, omega], 1)
         hidden = self.gru(x, aligned)
         q_tmp, g_logit = self.heads(hidden).chunk(2, 1)
+        q_tmp = q_tmp + self.history_skip * rho_w / TEMPORAL_BOUND
         gate = torch.sigmoid(g_logit)
         v = gate * TEMPORAL_BOUND * torch.tanh(q_tmp)                          # Eq. 14, before U
         v4 = convex_upsample(v, self.up_mask(hidden))

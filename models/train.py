@@ -192,6 +192,32 @@ def load_checkpoint(path: str | Path, *, return_dict: bool = False):
     return (model, ck) if return_dict else model
 
 
+def load_init(path: str | Path, stage: int) -> RideCalibrator:
+    """The start of ``stage`` from an earlier stage's checkpoint: the modules of earlier stages
+    (frozen from here on) must load exactly; the modules this or a later stage trains are loaded
+    where a tensor's shape matches and keep their fresh initialisation otherwise (logged), so a
+    changed temporal module can be trained from an existing Stage-2 checkpoint."""
+    ck = read_checkpoint(path)
+    cfg = _rebuild(CalibratorConfig, ck["config"], f"checkpoint {path}: config")
+    model = RideCalibrator(cfg)
+    later = {m for st, mods in STAGE_MODULES.items() if st >= stage for m in mods}
+    own = model.state_dict()
+    saved = ck["state_dict"]
+    fresh = [k for k, v in own.items() if k.split(".")[0] in later and (k not in saved or saved[k].shape != v.shape)]
+    exact = {k: v for k, v in saved.items() if k not in fresh}
+    try:
+        missing, unknown = model.load_state_dict(exact, strict=False)
+    except RuntimeError as e:
+        raise ConfigError(f"checkpoint {path}: cannot start stage {stage} from it ({e})") from e
+    stale = [k for k in unknown if k.split(".")[0] not in later]
+    if [k for k in missing if k not in fresh] or stale:
+        raise ConfigError(f"checkpoint {path}: cannot start stage {stage} from it (missing "
+                          f"{sorted(set(missing) - set(fresh))}, unknown {sorted(stale)})")
+    if fresh:
+        log.info("stage %d from %s: freshly initialised %s", stage, path, fresh)
+    return model
+
+
 # ------------------------------------------------------------------ data
 
 def sequence_roots(config: TrainConfig, *, generate: bool = True) -> dict[str, list[Path]]:
@@ -568,7 +594,7 @@ def train(stage: int | str, config: TrainConfig, out_dir: str | Path, *, resume:
         if model is None:
             prev = Path(init_checkpoint) if init_checkpoint else out_dir / f"stage{s - 1}.pt"
             if s > 1 and prev.is_file():
-                model = load_checkpoint(prev)
+                model = load_init(prev, s)
             else:
                 if s > 1:
                     log.warning("stage %d starts without a stage-%d checkpoint (%s)", s, s - 1, prev)

@@ -12,7 +12,7 @@ The graph's contract, batch 1, H×W the working size, M = max_anchors (``INPUT_N
     uv [1, M, 2] f32 px   z [1, M] f32 m   pad [1, M] bool (True = padding slot)
     flow_backward [1, 2, H, W] f32 px   flow_confidence [1, 1, H, W] f32   flow_in_bounds [1, 1, H, W] bool
     state_alpha_global [1] f32   state_initialised [1] bool   state_g_prev [1, 16] f32
-    state_hidden [1, 16, H/8, W/8] f32   state_has_prev [1] bool
+    state_hidden [1, 16, H/8, W/8] f32   state_has_prev [1] bool   state_depth_prev [1, 2, H/8, W/8] f32
 
 Missing flow is zero flow, zero confidence and in_bounds False: Eq. 13 multiplies the warped
 history by c_t and the GRU's flow cues are the pooled c_t and m_b, so this is exactly the
@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 MANIFEST_FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 ONNX_NAME = "calibrator.onnx"
-STATE_FIELDS = ("alpha_global", "initialised", "g_prev", "hidden", "has_prev")
+STATE_FIELDS = ("alpha_global", "initialised", "g_prev", "hidden", "has_prev", "depth_prev")
 INPUT_NAMES = ("image", "prior", "floor_mask", "uv", "z", "pad", "flow_backward", "flow_confidence",
                "flow_in_bounds") + tuple(f"state_{f}" for f in STATE_FIELDS)
 OUTPUT_NAMES = ("depth", "valid", "alpha_global", "alpha_obs", "obs_valid", "gain", "drift", "eta", "anchor_valid",
@@ -49,11 +49,11 @@ OUTPUT_NAMES = ("depth", "valid", "alpha_global", "alpha_obs", "obs_valid", "gai
 MANIFEST_KEYS = frozenset({"format_version", "opset", "exporter", "versions", "working_size", "max_anchors",
                            "inputs", "outputs", "checkpoint", "onnx_sha256", "parity"})
 
-STATE_FORMAT_VERSION = 1
+STATE_FORMAT_VERSION = 2                 # 2: depth_prev added (the temporal depth-history cue)
 _STATE_MAGIC = b"RIDECST\x00"            # 8 bytes, then u32 version, u32 header length (little endian)
 _STATE_PREFIX = struct.Struct("<8sII")
 _STATE_DTYPES = {"alpha_global": np.dtype("<f4"), "initialised": np.dtype(bool), "g_prev": np.dtype("<f4"),
-                 "hidden": np.dtype("<f4"), "has_prev": np.dtype(bool)}
+                 "hidden": np.dtype("<f4"), "has_prev": np.dtype(bool), "depth_prev": np.dtype("<f4")}
 _DTYPES = {"float32": np.dtype(np.float32), "bool": np.dtype(bool)}
 
 
@@ -62,7 +62,8 @@ class CalibratorStateArrays:
     """One session's recurrent state (ARCHITECTURE.md §5), batch 1 as the graph takes it:
 
     alpha_global [1] f32 nepers (Eq. 9), initialised [1] bool, g_prev [1, Cg] f32 (GAP(F¹_{t−1})),
-    hidden [1, C, H/8, W/8] f32 (H_{t−1}, Eq. 13), has_prev [1] bool. Arrays are read-only copies.
+    hidden [1, C, H/8, W/8] f32 (H_{t−1}, Eq. 13), has_prev [1] bool, depth_prev [1, 2, H/8, W/8] f32
+    (D_{t−1} pooled for the depth-history cue, models/state.py). Arrays are read-only copies.
     """
 
     alpha_global: np.ndarray
@@ -70,6 +71,7 @@ class CalibratorStateArrays:
     g_prev: np.ndarray
     hidden: np.ndarray
     has_prev: np.ndarray
+    depth_prev: np.ndarray
 
     def __post_init__(self) -> None:
         for f in STATE_FIELDS:
@@ -83,14 +85,15 @@ class CalibratorStateArrays:
         shapes = {f: getattr(self, f).shape for f in STATE_FIELDS}
         ok = (shapes["alpha_global"] == shapes["initialised"] == shapes["has_prev"] == (1,)
               and len(shapes["g_prev"]) == 2 and shapes["g_prev"][0] == 1
-              and len(shapes["hidden"]) == 4 and shapes["hidden"][0] == 1)
+              and len(shapes["hidden"]) == 4 and shapes["hidden"][0] == 1
+              and shapes["depth_prev"] == (1, 2) + shapes["hidden"][2:])
         if not ok:
             raise InvalidInputError(f"calibrator state: expected alpha_global/initialised/has_prev [1], "
-                                    f"g_prev [1, Cg], hidden [1, C, h, w]; got {shapes}")
+                                    f"g_prev [1, Cg], hidden [1, C, h, w], depth_prev [1, 2, h, w]; got {shapes}")
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the arrays (76,870 at 320×240 with the default sizes)."""
+        """Bytes of the arrays (86,470 at 320×240 with the default sizes)."""
         return sum(getattr(self, f).nbytes for f in STATE_FIELDS)
 
     def to_bytes(self) -> bytes:

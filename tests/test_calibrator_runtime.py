@@ -19,7 +19,8 @@ def _state(seed: int = 0, h: int = 30, w: int = 40) -> CalibratorStateArrays:
     return CalibratorStateArrays(alpha_global=np.array([0.25], np.float32), initialised=np.array([True]),
                                  g_prev=rng.standard_normal((1, 16)).astype(np.float32),
                                  hidden=rng.standard_normal((1, 16, h, w)).astype(np.float32),
-                                 has_prev=np.array([False]))
+                                 has_prev=np.array([False]),
+                                 depth_prev=rng.random((1, 2, h, w)).astype(np.float32))
 
 
 class TestStateBytes:
@@ -27,7 +28,7 @@ class TestStateBytes:
         s = _state()
         hidden = s.hidden.copy()
         hidden[0, 0, 0, :3] = [np.nan, -0.0, np.inf]          # bit patterns survive, not just values
-        s = CalibratorStateArrays(s.alpha_global, s.initialised, s.g_prev, hidden, s.has_prev)
+        s = CalibratorStateArrays(s.alpha_global, s.initialised, s.g_prev, hidden, s.has_prev, s.depth_prev)
         back = CalibratorStateArrays.from_bytes(s.to_bytes())
         for f in STATE_FIELDS:
             a, b = getattr(s, f), getattr(back, f)
@@ -35,14 +36,14 @@ class TestStateBytes:
         assert back.to_bytes() == s.to_bytes()
 
     def test_nbytes(self):
-        # 16·30·40·4 + 16·4 + 4 + 2 (docs/models.md, CalibratorState.nbytes at 320×240)
-        assert _state().nbytes == 76_870
+        # 16·30·40·4 + 16·4 + 4 + 2 + 2·30·40·4 (docs/models.md, CalibratorState.nbytes at 320×240)
+        assert _state().nbytes == 86_470
         assert len(_state().to_bytes()) > 76_870
 
     def test_arrays_are_private_and_read_only(self):
         g = np.zeros((1, 16), np.float32)
         s = CalibratorStateArrays(np.zeros(1, np.float32), np.zeros(1, bool), g, np.zeros((1, 16, 2, 2), np.float32),
-                                  np.zeros(1, bool))
+                                  np.zeros(1, bool), np.zeros((1, 2, 2, 2), np.float32))
         g[0, 0] = 1.0
         assert s.g_prev[0, 0] == 0.0
         with pytest.raises(ValueError):
@@ -50,8 +51,8 @@ class TestStateBytes:
 
     def test_rejects_other_versions_and_damage(self):
         data = _state().to_bytes()
-        wrong_version = data[:8] + struct.pack("<I", 2) + data[12:]
-        with pytest.raises(InvalidInputError, match="version 2"):
+        wrong_version = data[:8] + struct.pack("<I", 1) + data[12:]   # version 1 had no depth_prev
+        with pytest.raises(InvalidInputError, match="version 1"):
             CalibratorStateArrays.from_bytes(wrong_version)
         with pytest.raises(InvalidInputError, match="magic"):
             CalibratorStateArrays.from_bytes(b"X" + data[1:])
@@ -62,20 +63,23 @@ class TestStateBytes:
         with pytest.raises(InvalidInputError, match="header"):
             CalibratorStateArrays.from_bytes(data[:16] + b"{" * header_len + data[16 + header_len:])
         flags = bytearray(data)
-        flags[-1] = 2                                              # has_prev is bool: only 0/1
+        flags[-1 - _state().depth_prev.nbytes] = 2                 # has_prev (before depth_prev) is bool: only 0/1
         with pytest.raises(InvalidInputError, match="0/1"):
             CalibratorStateArrays.from_bytes(bytes(flags))
 
     def test_rejects_wrong_dtypes_and_shapes(self):
         s = _state()
+        d = s.depth_prev
         with pytest.raises(InvalidInputError, match="hidden"):
-            CalibratorStateArrays(s.alpha_global, s.initialised, s.g_prev, s.hidden.astype(np.float64), s.has_prev)
+            CalibratorStateArrays(s.alpha_global, s.initialised, s.g_prev, s.hidden.astype(np.float64), s.has_prev, d)
         with pytest.raises(InvalidInputError, match="initialised"):
-            CalibratorStateArrays(s.alpha_global, s.initialised.astype(np.uint8), s.g_prev, s.hidden, s.has_prev)
+            CalibratorStateArrays(s.alpha_global, s.initialised.astype(np.uint8), s.g_prev, s.hidden, s.has_prev, d)
         with pytest.raises(InvalidInputError, match="expected"):
-            CalibratorStateArrays(np.zeros(2, np.float32), s.initialised, s.g_prev, s.hidden, s.has_prev)
+            CalibratorStateArrays(np.zeros(2, np.float32), s.initialised, s.g_prev, s.hidden, s.has_prev, d)
         with pytest.raises(InvalidInputError, match="expected"):
-            CalibratorStateArrays(s.alpha_global, s.initialised, s.g_prev, s.hidden[0], s.has_prev)
+            CalibratorStateArrays(s.alpha_global, s.initialised, s.g_prev, s.hidden[0], s.has_prev, d)
+        with pytest.raises(InvalidInputError, match="depth_prev"):     # not at the hidden state's resolution
+            CalibratorStateArrays(s.alpha_global, s.initialised, s.g_prev, s.hidden, s.has_prev, d[..., :-1])
 
 
 # ------------------------------------------------------------------ manifest and providers
@@ -84,11 +88,11 @@ def _io(H: int = 240, W: int = 320, M: int = 256) -> tuple[list, list]:
     """The contract's input/output entries as export.calibrator writes them."""
     hw, f32, b = [1, 1, H, W], "float32", "bool"
     ins = [[1, 3, H, W], hw, hw, [1, M, 2], [1, M], [1, M], [1, 2, H, W], hw, hw,
-           [1], [1], [1, 16], [1, 16, H // 8, W // 8], [1]]
-    in_types = [f32, f32, b, f32, f32, b, f32, f32, b, f32, b, f32, f32, b]
+           [1], [1], [1, 16], [1, 16, H // 8, W // 8], [1], [1, 2, H // 8, W // 8]]
+    in_types = [f32, f32, b, f32, f32, b, f32, f32, b, f32, b, f32, f32, b, f32]
     outs = [hw, hw, [1], [1], [1], [1], [1], [1, M], [1, M], hw, hw, [1, 1, H // 8, W // 8],
-            [1], [1], [1, 16], [1, 16, H // 8, W // 8], [1]]
-    out_types = [f32, b, f32, f32, b, f32, f32, f32, b, f32, f32, f32, f32, b, f32, f32, b]
+            [1], [1], [1, 16], [1, 16, H // 8, W // 8], [1], [1, 2, H // 8, W // 8]]
+    out_types = [f32, b, f32, f32, b, f32, f32, f32, b, f32, f32, f32, f32, b, f32, f32, b, f32]
     return ([{"name": n, "shape": s, "dtype": t} for n, s, t in zip(INPUT_NAMES, ins, in_types)],
             [{"name": n, "shape": s, "dtype": t} for n, s, t in zip(OUTPUT_NAMES, outs, out_types)])
 

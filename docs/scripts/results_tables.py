@@ -2,8 +2,11 @@
 
     .venv/bin/python docs/scripts/results_tables.py [docs/results]
 
-Table 1: RIDE against the baselines per dataset and anchor mode; Table 2: the ablations; Table 3:
-per prior backend; and the bar checks, each printed with the numbers it compares.
+Table 1: RIDE against the baselines per dataset and anchor mode on uninterrupted routes
+(docs/scripts/results_clean.sh, files clean_*); Table 1b: the same with a 10-frame anchor outage
+(docs/scripts/results.sh, files results_*); Table 2: the ablations (outage runs); Table 3: per
+prior backend; and the bar checks, each printed with the numbers it compares. The accuracy bars
+are checked on the Table 1 runs, the outage bar on the Table 1b runs.
 """
 
 import json
@@ -44,14 +47,32 @@ HEAD = ("| method | AbsRel | δ1 | held-out | TGE | coverage | outage coverage |
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|")
 
 
-def load(root: Path, key: str, prior: str, mode: str):
-    p = root / f"results_{key}_{prior}_{mode}.json"
+CLEAN_HEAD = ("| method | AbsRel | δ1 | held-out | TGE | coverage |\n"
+              "|---|---:|---:|---:|---:|---:|")
+
+
+def clean_row(name, m):
+    return (f"| {name} | {fmt(m['abs_rel'])} | {fmt(m['delta1'])} | {fmt(m.get('heldout'))} | {fmt(m['tge'])} | "
+            f"{fmt(m['coverage'], 3)} |")
+
+
+def load(root: Path, key: str, prior: str, mode: str, kind: str = "results"):
+    p = root / f"{kind}_{key}_{prior}_{mode}.json"
     return json.loads(p.read_text()) if p.is_file() else None
 
 
+def outage_bar(name: str, mode: str, m: dict) -> list[str]:
+    r, base = m["ride"], {b: m[b] for b in BASELINES if b in m}
+    if r.get("outage_coverage") is None:
+        return []
+    ok = lambda c: "✓" if c else "✗"
+    return [f"- {name}, {mode}, 10-frame outage: RIDE outage coverage {r['outage_coverage']:.3f} "
+            f"({ok(r['outage_coverage'] >= 0.95)} ≥ 0.95); baselines {max(v['outage_coverage'] for v in base.values()):.3f}"]
+
+
 def bars(name: str, mode: str, m: dict) -> list[str]:
-    """The issue's bars for one run: RIDE against the baselines (the ablations are variants of
-    RIDE and are reported in Table 2, not counted as competitors)."""
+    """The issue's accuracy bars for one run: RIDE against the baselines (the ablations are
+    variants of RIDE and are reported in Table 2, not counted as competitors)."""
     r, base = m["ride"], {b: m[b] for b in BASELINES if b in m}
     best_d1 = max(v["delta1"] for v in base.values())
     best_tge = min(v["tge"] for v in base.values())
@@ -62,17 +83,26 @@ def bars(name: str, mode: str, m: dict) -> list[str]:
     if mode == "reloc":
         low = min(v["abs_rel"] for v in base.values())
         out.append(f"  AbsRel {r['abs_rel']:.4f} vs lowest baseline {low:.4f} ({ok(r['abs_rel'] < low)} below every baseline)")
-    if r.get("outage_coverage") is not None:
-        out.append(f"  outage coverage {r['outage_coverage']:.3f} ({ok(r['outage_coverage'] >= 0.95)} ≥ 0.95); "
-                   f"baselines {max(v['outage_coverage'] for v in base.values()):.3f}")
     return out
 
 
 def main() -> None:
     root = Path(sys.argv[1] if len(sys.argv) > 1 else "docs/results")
-    checks = []
+    checks, outage_checks = [], []
     for mode in ("rgbd", "reloc"):
-        print(f"\n### Table 1 — {mode} anchors, FastDepth prior\n")
+        print(f"\n### Table 1 — {mode} anchors, FastDepth prior, uninterrupted routes\n")
+        for key, title in DATASETS:
+            d = load(root, key, "fastdepth", mode, "clean")
+            if d is None:
+                continue
+            m = d["methods"]
+            print(f"**{title}** ({d['config']['n_frames']} frames)\n\n{CLEAN_HEAD}")
+            for n in ["ride"] + BASELINES:
+                if n in m:
+                    print(clean_row(f"**{n}**" if n == "ride" else n, m[n]))
+            print()
+            checks += bars(title, mode, m)
+        print(f"\n### Table 1b — {mode} anchors, FastDepth prior, with a 10-frame anchor outage\n")
         for key, title in DATASETS:
             d = load(root, key, "fastdepth", mode)
             if d is None:
@@ -83,7 +113,7 @@ def main() -> None:
                 if n in m:
                     print(row(f"**{n}**" if n == "ride" else n, m[n], cf[n]))
             print()
-            checks += bars(title, mode, m)
+            outage_checks += outage_bar(title, mode, m)
         print(f"\n### Table 2 — ablations, {mode} anchors, FastDepth prior\n")
         for key, title in DATASETS:
             d = load(root, key, "fastdepth", mode)
@@ -108,12 +138,15 @@ def main() -> None:
                     print(row(n, d["methods"][n], cf[n]))
             print()
     print("\n### Bars\n")
+    print("Accuracy (Table 1, uninterrupted routes):\n")
     print("\n".join(checks))
-    icl = load(root, "icl", "fastdepth", "reloc")
+    icl = load(root, "icl", "fastdepth", "reloc", "clean")
     if icl is not None:
         r = icl["methods"]["ride"]
         print(f"- icl_livingroom1 reloc: RIDE δ1 {r['delta1']:.4f} ({'✓' if r['delta1'] >= 0.93 else '✗'} ≥ 0.93), "
               f"AbsRel {r['abs_rel']:.4f} ({'✓' if r['abs_rel'] <= 0.09 else '✗'} ≤ 0.09)")
+    print("\nOutage (Table 1b):\n")
+    print("\n".join(outage_checks))
 
 
 if __name__ == "__main__":

@@ -310,7 +310,7 @@ class TestRuntime:
         np.testing.assert_array_equal(ra.depth, ra2.depth)
         assert bool(a1.initialised[0]) and not bool(b1.initialised[0])   # 5 anchors < 8: no valid scale
         assert CalibratorStateArrays.from_bytes(a1.to_bytes()).to_bytes() == a1.to_bytes()
-        assert a1.nbytes == 76_870
+        assert a1.nbytes == 86_470
 
     def test_truncation_and_float_image(self, runtime, frames):
         f, s = frames[2], runtime.init_state()
@@ -332,7 +332,8 @@ class TestRuntime:
                        (4, f["z"][:-1]), (6, "state")]:
             with pytest.raises(InvalidInputError):
                 runtime.step(*args[:i], bad, *args[i + 1:])
-        small = CalibratorStateArrays(**{k: np.zeros((1, 16, 8, 8), np.float32) if k == "hidden" else getattr(s, k)
+        small_shapes = {"hidden": (1, 16, 8, 8), "depth_prev": (1, 2, 8, 8)}   # consistent, but not 320×240's
+        small = CalibratorStateArrays(**{k: np.zeros(small_shapes[k], np.float32) if k in small_shapes else getattr(s, k)
                                          for k in STATE_FIELDS})
         with pytest.raises(InvalidInputError, match="hidden"):
             runtime.step(*args[:6], small)

@@ -41,4 +41,4 @@ def test_shipped_checkpoint_was_trained_on_every_prior_backend():
     ck = read_checkpoint(CHECKPOINT)
     sim, gmap, learned = ck["train_config"]["priors"]["weights"]
     assert sim > 0 and gmap > 0 and learned > 0
-    assert sum(p.numel() for p in load_checkpoint(CHECKPOINT).parameters()) == 44_639
+    assert sum(p.numel() for p in load_checkpoint(CHECKPOINT).parameters()) == 45_504

@@ -14,7 +14,8 @@ from models.scale_memory import (DRIFT_BOUND, N_SUPPORT, GlobalScaleMemory, cauc
                                  robust_scale_obs)
 from models.spatial import (DENSE_SIGMAS, DENSE_TAU, N_PROMPTS, N_SPARSE_PROMPTS, SPATIAL_BOUND, SpatialDecoder,
                             anchor_prompts, densify, rasterise)
-from models.temporal import TEMPORAL_BOUND, TemporalModule, align_history, warp
+from models.temporal import (HISTORY_CLIP, TEMPORAL_BOUND, TemporalModule, align_history, depth_history_cue,
+                             pool_depth, warp)
 from ride.calibration import anchor_residuals as np_anchor_residuals
 from ride.calibration import robust_scale
 from ride.errors import ConfigError, InvalidInputError
@@ -74,10 +75,14 @@ class TestStep:
         assert s2.hidden.shape == s.hidden.shape == (2, 16, H // 8, W // 8)
         assert s2.g_prev.shape == (2, 16) and s2.has_prev.all() and s2.initialised.all()
         assert not s.has_prev.any() and not s.initialised.any()  # the input state is not modified
+        # the carried depth history is the output pooled to stride 8 (share, share · mean log D)
+        log_d = torch.log(torch.where(out.valid, out.depth, 1.0))
+        torch.testing.assert_close(s2.depth_prev, pool_depth(log_d, out.valid, (H // 8, W // 8)))
+        assert s2.depth_prev[:, 0].mean() > 0.5 and torch.equal(s.depth_prev, torch.zeros_like(s.depth_prev))
 
     def test_state_bytes_at_320x240(self):
-        # 16·30·40·4 (hidden) + 16·4 (g_prev) + 4 (α) + 1 + 1 (flags)
-        assert init_state(1, 240, 320).nbytes() == 76870
+        # 16·30·40·4 (hidden) + 16·4 (g_prev) + 4 (α) + 1 + 1 (flags) + 2·30·40·4 (depth_prev)
+        assert init_state(1, 240, 320).nbytes() == 86470
 
     def test_five_step_causal_run(self, model):
         s = model.init_state(2, H, W)
@@ -420,7 +425,8 @@ class TestBounds:
         torch.manual_seed(0)
         tm = TemporalModule()
         x = _frame(0, B=1, flow=True)
-        args = (torch.randn(1, 16, 8, 12), torch.ones(1, dtype=torch.bool), x.flow, torch.randn(1, 24, 8, 12),
+        args = (torch.randn(1, 16, 8, 12), torch.ones(1, dtype=torch.bool), _depth_prev(), torch.randn(1, 1, 8, 12),
+                x.flow, torch.randn(1, 24, 8, 12),
                 torch.randn(1, 1, 8, 12), torch.randn(1, N_PROMPTS, 8, 12), torch.tensor([0.5]), torch.randn(1, 1, 8, 12),
                 (H, W))
         out = tm(*args)
@@ -459,19 +465,85 @@ class TestTemporalAlignment:
         torch.manual_seed(0)
         tm = TemporalModule()
         hidden_prev = torch.randn(1, 16, 8, 12)
+        hist = (_depth_prev(), torch.randn(1, 1, 8, 12))
         rest = (torch.randn(1, 24, 8, 12), torch.randn(1, 1, 8, 12), torch.randn(1, N_PROMPTS, 8, 12), torch.tensor([0.5]),
                 torch.randn(1, 1, 8, 12), (H, W))
         yes = torch.ones(1, dtype=torch.bool)
-        with_flow = tm(hidden_prev, yes, _frame(0, B=1, flow=True).flow, *rest)
+        with_flow = tm(hidden_prev, yes, *hist, _frame(0, B=1, flow=True).flow, *rest)
         assert with_flow.aligned.abs().max() > 0
-        no_flow = tm(hidden_prev, yes, None, *rest)
+        no_flow = tm(hidden_prev, yes, *hist, None, *rest)
         assert torch.equal(no_flow.aligned, torch.zeros_like(hidden_prev))
-        # the result equals a step from a zero history: nothing of H_{t−1} leaks through
-        fresh = tm(torch.zeros_like(hidden_prev), yes, None, *rest)
+        # the result equals a step from a zero history: nothing of H_{t−1} or D_{t−1} leaks through
+        fresh = tm(torch.zeros_like(hidden_prev), yes, torch.zeros_like(hist[0]), hist[1], None, *rest)
         assert torch.equal(no_flow.hidden, fresh.hidden) and torch.equal(no_flow.delta_tmp, fresh.delta_tmp)
-        # no previous frame: zero history even with flow
-        first = tm(hidden_prev, ~yes, _frame(0, B=1, flow=True).flow, *rest)
+        # no previous frame: zero history even with flow, the same as a zero history
+        first = tm(hidden_prev, ~yes, *hist, _frame(0, B=1, flow=True).flow, *rest)
+        zero = tm(torch.zeros_like(hidden_prev), ~yes, torch.zeros_like(hist[0]), hist[1],
+                  _frame(0, B=1, flow=True).flow, *rest)
         assert torch.equal(first.aligned, torch.zeros_like(hidden_prev))
+        assert torch.equal(first.delta_tmp, zero.delta_tmp)
+
+
+def _depth_prev(h: int = 8, w: int = 12, seed: int = 0) -> torch.Tensor:
+    """A pooled D_{t−1} (models/temporal.py pool_depth layout): share in [0, 1], share · log D."""
+    g = torch.Generator().manual_seed(seed)
+    share = torch.rand(1, 1, h, w, generator=g)
+    return torch.cat([share, share * (0.5 + torch.rand(1, 1, h, w, generator=g))], 1)
+
+
+class TestDepthHistoryCue:
+    def test_pool_depth_is_the_masked_cell_mean(self):
+        g = torch.Generator().manual_seed(1)
+        log_d = torch.randn(1, 1, 16, 24, generator=g)
+        valid = torch.rand(1, 1, 16, 24, generator=g) > 0.3
+        valid[..., :8, :8] = False                                     # one empty cell
+        p = pool_depth(log_d, valid, (2, 3))
+        for i in range(2):
+            for j in range(3):
+                cell_v = valid[0, 0, 8 * i:8 * i + 8, 8 * j:8 * j + 8]
+                cell_d = log_d[0, 0, 8 * i:8 * i + 8, 8 * j:8 * j + 8]
+                assert float(p[0, 0, i, j]) == pytest.approx(float(cell_v.float().mean()), abs=1e-6)
+                mean = float(cell_d[cell_v].mean()) if cell_v.any() else 0.0
+                assert float(p[0, 1, i, j]) == pytest.approx(float(cell_v.float().mean()) * mean, abs=1e-5)
+        assert float(p[0, 0, 0, 0]) == 0.0 and float(p[0, 1, 0, 0]) == 0.0
+
+    def test_cue_is_the_aligned_previous_depth_minus_the_current(self):
+        # D_{t−1} a ramp in log depth, half the pixels of every cell valid; the scene moved by an
+        # integer number of cells (flow exactly −2 cells in x): ρ = ramp shifted − current, ω = c · share
+        h, w, H, W = 6, 10, 48, 80
+        ramp = torch.linspace(0.0, 0.9, w).view(1, 1, 1, w).expand(1, 1, h, w)
+        prev = torch.cat([torch.full((1, 1, h, w), 0.5), 0.5 * ramp], 1)
+        backward = torch.zeros(1, 2, H, W)
+        backward[:, 0] = 16.0                                           # u in t sits at u + 2 cells in t−1
+        conf = torch.full((1, 1, H, W), 0.8)
+        current = torch.full((1, 1, h, w), 0.2)
+        rho, omega = depth_history_cue(prev, backward, conf, current)
+        inside = (slice(None), slice(None), slice(None), slice(0, w - 2))
+        torch.testing.assert_close(rho[inside], (ramp[..., 2:] - 0.2).clamp(-0.5, 0.5))
+        torch.testing.assert_close(omega[inside], torch.full_like(omega[inside], 0.4))
+        assert torch.equal(omega[..., w - 2:], torch.zeros(1, 1, h, 2))   # out of bounds: no cue
+        assert torch.equal(rho[..., w - 2:], torch.zeros(1, 1, h, 2))
+        # far from the current estimate: clipped at HISTORY_CLIP
+        rho_far, _ = depth_history_cue(prev, backward, conf, current - 3.0)
+        assert torch.allclose(rho_far[inside], torch.full_like(rho_far[inside], HISTORY_CLIP))
+
+    def test_untrained_proposal_follows_the_history(self):
+        # with the GRU heads zeroed, q_tmp = history_skip · ρω / 0.3 exactly (the skip's initialisation)
+        torch.manual_seed(0)
+        tm = TemporalModule()
+        with torch.no_grad():
+            tm.heads.weight.zero_()
+            tm.heads.bias.zero_()
+        h, w = 8, 12
+        prev = torch.cat([torch.ones(1, 1, h, w), torch.full((1, 1, h, w), 1.1)], 1)
+        x = _frame(0, B=1, flow=True)
+        current = torch.full((1, 1, h, w), 1.0)
+        out = tm(torch.zeros(1, 16, h, w), torch.ones(1, dtype=torch.bool), prev, current, x.flow,
+                 torch.randn(1, 24, h, w), torch.randn(1, 1, h, w), torch.randn(1, N_PROMPTS, h, w), torch.tensor([0.5]),
+                 torch.randn(1, 1, h, w), (H, W))
+        rho, omega = depth_history_cue(prev, x.flow.backward, x.flow.confidence, current)
+        torch.testing.assert_close(out.q_tmp, rho * omega / TEMPORAL_BOUND)
+        assert (omega > 0).any()
 
     def test_missing_flow_keeps_global_memory(self, model):
         with torch.inference_mode():

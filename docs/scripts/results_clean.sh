@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# Table 1 without the anchor outage (docs/RESULTS.md, "Table 1 on uninterrupted routes"): RIDE and
+# the per-frame baselines, FastDepth prior, both anchor modes, the same frames as results.sh.
+#   docs/scripts/results_clean.sh [CHECKPOINT] [OUT_DIR]
+# Same prerequisites as docs/scripts/results.sh; then docs/scripts/results_tables.py reads both.
+set -euo pipefail
+CKPT=${1:-models/checkpoints/ride_calibrator.pt}
+OUT=${2:-docs/results}
+FD=onnx:../shared/models/fastdepth/fastdepth_224.onnx
+M=ride,robust_scale_spatial,uniform_median,robust_scale,least_squares
+for mode in rgbd reloc; do
+  .venv/bin/ride eval ../shared/data/icl_livingroom1 --map runs/icl_every10.ply --prior "$FD" --anchors $mode \
+    --every 2 --checkpoint "$CKPT" --methods $M --quiet --json "$OUT/clean_icl_fastdepth_$mode.json"
+  for s in 1 9 15; do
+    .venv/bin/ride eval runs/test_seeds/seed_$s --map runs/test_seeds/seed_$s/map.ply --prior "$FD" --anchors $mode \
+      --every 1 --checkpoint "$CKPT" --methods $M --quiet --json "$OUT/clean_synth${s}_fastdepth_$mode.json"
+  done
+done
