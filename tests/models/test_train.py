@@ -11,7 +11,7 @@ from models.data import clip_step_inputs
 from models.losses import (exclusion_mask, focal_bce, loss_tgm, masked_mean, oracle_alpha,
                            smooth_l1)
 from models.train import (TrainConfig, epoch_batches, load_checkpoint, make_checkpoint, make_dataset,
-                          read_checkpoint, save_checkpoint, sequence_roots, set_trainable, stage1_loss,
+                          load_init, read_checkpoint, save_checkpoint, sequence_roots, set_trainable, stage1_loss,
                           stage2_loss, stage3_chunk, train)
 from ride.errors import ConfigError
 
@@ -191,6 +191,32 @@ def test_checkpoint_roundtrip_and_strictness(cfg, tmp_path, roots):
     torch.save({**ck, "config_hash": "0" * 64}, tmp_path / "hash.pt")
     with pytest.raises(ConfigError, match="config_hash"):
         load_checkpoint(tmp_path / "hash.pt")
+
+
+def test_load_init_keeps_frozen_modules_and_refreshes_changed_ones(cfg, tmp_path):
+    # a Stage-2 checkpoint whose temporal GRU had another input width (as before the depth-history
+    # cue): Stage 3 starts with encoder/reliability/spatial exactly as saved, the changed GRU fresh
+    torch.manual_seed(2)
+    model = RideCalibrator()
+    ck = make_checkpoint(model, cfg, 2, {})
+    sd = dict(ck["state_dict"])
+    sd["temporal.gru.gates.weight"] = torch.zeros(32, 54, 3, 3)           # old shape
+    del sd["temporal.history_skip"]                                      # parameter that did not exist
+    path = save_checkpoint({**ck, "state_dict": sd}, tmp_path / "old_stage2.pt")
+    with pytest.raises(ConfigError, match="state_dict"):
+        load_checkpoint(path)                                             # strict loading refuses it
+    m3 = load_init(path, 3)
+    for k, v in model.state_dict().items():
+        if k.split(".")[0] in ("encoder", "reliability", "spatial") or k == "temporal.heads.weight":
+            assert torch.equal(m3.state_dict()[k], v), k
+    assert m3.state_dict()["temporal.gru.gates.weight"].shape == (32, 56, 3, 3)
+    assert float(m3.temporal.history_skip.detach()) == 1.0
+    # a frozen module may not change: starting Stage 3 with a mismatching encoder is an error
+    sd_bad = dict(ck["state_dict"])
+    sd_bad["encoder.stem.weight"] = torch.zeros(3, 3, 1, 1)
+    bad = save_checkpoint({**ck, "state_dict": sd_bad}, tmp_path / "bad.pt")
+    with pytest.raises(ConfigError, match="cannot start stage 3"):
+        load_init(bad, 3)
 
 
 def test_train_all_and_resume(cfg, roots, tmp_path):
