@@ -36,7 +36,6 @@ from models.spatial import N_PROMPTS
 TEMPORAL_BOUND = 0.3   # Eq. 14
 UPSAMPLE = 2           # learned convex upsampling factor (stride 8 → 4)
 HISTORY_CLIP = 0.5     # |ρ| bound of the depth-history cue, nepers
-HISTORY_CHANNELS = 2   # depth_prev: (valid share, share · mean log D)
 
 
 def resize_flow(flow: Tensor, out_hw: tuple[int, int]) -> Tensor:
