@@ -61,6 +61,27 @@ def load(root: Path, key: str, prior: str, mode: str, kind: str = "results"):
     return json.loads(p.read_text()) if p.is_file() else None
 
 
+def runs(root: Path, mode: str, kind: str):
+    """(title, run JSON) of every dataset with a FastDepth run of this mode and kind."""
+    for key, title in DATASETS:
+        d = load(root, key, "fastdepth", mode, kind)
+        if d is not None:
+            yield title, d
+
+
+def label(name: str) -> str:
+    return f"**{name}**" if name == "ride" else name
+
+
+def print_table(title: str, head: str, fmt_row, methods: dict, names=None) -> None:
+    """One dataset's table: RIDE and the baselines (or ``names``) present in ``methods``."""
+    print(f"{title}\n\n{head}")
+    for n in names or ["ride"] + BASELINES:
+        if n in methods:
+            print(fmt_row(n))
+    print()
+
+
 def outage_bar(name: str, mode: str, m: dict) -> list[str]:
     r, base = m["ride"], {b: m[b] for b in BASELINES if b in m}
     if r.get("outage_coverage") is None:
@@ -91,40 +112,20 @@ def main() -> None:
     checks, outage_checks = [], []
     for mode in ("rgbd", "reloc"):
         print(f"\n### Table 1 — {mode} anchors, FastDepth prior, uninterrupted routes\n")
-        for key, title in DATASETS:
-            d = load(root, key, "fastdepth", mode, "clean")
-            if d is None:
-                continue
-            m = d["methods"]
-            print(f"**{title}** ({d['config']['n_frames']} frames)\n\n{CLEAN_HEAD}")
-            for n in ["ride"] + BASELINES:
-                if n in m:
-                    print(clean_row(f"**{n}**" if n == "ride" else n, m[n]))
-            print()
-            checks += bars(title, mode, m)
+        for title, d in runs(root, mode, "clean"):
+            print_table(f"**{title}** ({d['config']['n_frames']} frames)", CLEAN_HEAD,
+                        lambda n: clean_row(label(n), d["methods"][n]), d["methods"])
+            checks += bars(title, mode, d["methods"])
         print(f"\n### Table 1b — {mode} anchors, FastDepth prior, with a 10-frame anchor outage\n")
-        for key, title in DATASETS:
-            d = load(root, key, "fastdepth", mode)
-            if d is None:
-                continue
-            m, cf = d["methods"], common_frames(d)
-            print(f"**{title}** ({d['config']['n_frames']} frames, outage {d['config']['outage']})\n\n{HEAD}")
-            for n in ["ride"] + BASELINES:
-                if n in m:
-                    print(row(f"**{n}**" if n == "ride" else n, m[n], cf[n]))
-            print()
-            outage_checks += outage_bar(title, mode, m)
-        print(f"\n### Table 2 — ablations, {mode} anchors, FastDepth prior\n")
-        for key, title in DATASETS:
-            d = load(root, key, "fastdepth", mode)
-            if d is None:
-                continue
+        for title, d in runs(root, mode, "results"):
             cf = common_frames(d)
-            print(f"**{title}**\n\n{HEAD}")
-            for n in ABLATIONS:
-                if n in d["methods"]:
-                    print(row(n, d["methods"][n], cf[n]))
-            print()
+            print_table(f"**{title}** ({d['config']['n_frames']} frames, outage {d['config']['outage']})", HEAD,
+                        lambda n: row(label(n), d["methods"][n], cf[n]), d["methods"])
+            outage_checks += outage_bar(title, mode, d["methods"])
+        print(f"\n### Table 2 — ablations, {mode} anchors, FastDepth prior\n")
+        for title, d in runs(root, mode, "results"):
+            cf = common_frames(d)
+            print_table(f"**{title}**", HEAD, lambda n: row(n, d["methods"][n], cf[n]), d["methods"], ABLATIONS)
     print("\n### Table 3 — per prior backend, rgbd anchors, synthetic test seeds\n")
     for prior in ("map", "simulated"):
         for key, title in DATASETS[1:]:
@@ -132,11 +133,8 @@ def main() -> None:
             if d is None:
                 continue
             cf = common_frames(d)
-            print(f"**{title}, prior {d['prior']}**\n\n{HEAD}")
-            for n in ["ride", "ride_no_state"] + BASELINES:
-                if n in d["methods"]:
-                    print(row(n, d["methods"][n], cf[n]))
-            print()
+            print_table(f"**{title}, prior {d['prior']}**", HEAD, lambda n: row(n, d["methods"][n], cf[n]),
+                        d["methods"], ["ride", "ride_no_state"] + BASELINES)
     print("\n### Bars\n")
     print("Accuracy (Table 1, uninterrupted routes):\n")
     print("\n".join(checks))
