@@ -192,19 +192,23 @@ def load_checkpoint(path: str | Path, *, return_dict: bool = False):
     return (model, ck) if return_dict else model
 
 
-def load_init(path: str | Path, stage: int) -> RideCalibrator:
+def load_init(path: str | Path, stage: int, *, fresh: bool = False) -> RideCalibrator:
     """The start of ``stage`` from an earlier stage's checkpoint: the modules of earlier stages
     (frozen from here on) must load exactly; the modules this or a later stage trains are loaded
     where a tensor's shape matches and keep their fresh initialisation otherwise (logged), so a
-    changed temporal module can be trained from an existing Stage-2 checkpoint."""
+    changed temporal module can be trained from an existing Stage-2 checkpoint. With ``fresh``
+    they all keep their initialisation, so a finished (Stage-3) checkpoint can start Stage 3 over
+    (a w9 sweep from the shipped calibrator's frozen modules)."""
     ck = read_checkpoint(path)
     cfg = _rebuild(CalibratorConfig, ck["config"], f"checkpoint {path}: config")
     model = RideCalibrator(cfg)
     later = {m for st, mods in STAGE_MODULES.items() if st >= stage for m in mods}
     own = model.state_dict()
     saved = ck["state_dict"]
-    fresh = [k for k, v in own.items() if k.split(".")[0] in later and (k not in saved or saved[k].shape != v.shape)]
-    exact = {k: v for k, v in saved.items() if k not in fresh}
+    restart = fresh
+    fresh = [k for k, v in own.items() if k.split(".")[0] in later
+             and (restart or k not in saved or saved[k].shape != v.shape)]
+    exact = {k: v for k, v in saved.items() if k not in fresh and not (restart and k.split(".")[0] in later)}
     try:
         missing, unknown = model.load_state_dict(exact, strict=False)
     except RuntimeError as e:
@@ -570,9 +574,10 @@ def train_stage(stage: int, model: RideCalibrator, config: TrainConfig, out_dir:
 
 
 def train(stage: int | str, config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
-          init_checkpoint: str | Path | None = None) -> dict:
+          init_checkpoint: str | Path | None = None, fresh: bool = False) -> dict:
     """Run stage 1, 2, 3 or "all" (1 → 2 → 3). A later stage starts from ``init_checkpoint``,
-    else from ``out_dir/stage{n−1}.pt`` when present (else from scratch, with a warning).
+    else from ``out_dir/stage{n−1}.pt`` when present (else from scratch, with a warning);
+    ``fresh`` starts its own modules from their initialisation (``load_init``).
     With ``resume`` an interrupted stage continues from ``out_dir/resume.pt`` (weights,
     optimizer, epoch, step, TBPTT state) and finished stages of "all" are skipped.
     Returns {"stages": {n: {...}}, "log": path, "checkpoint": last checkpoint}."""
@@ -594,7 +599,7 @@ def train(stage: int | str, config: TrainConfig, out_dir: str | Path, *, resume:
         if model is None:
             prev = Path(init_checkpoint) if init_checkpoint else out_dir / f"stage{s - 1}.pt"
             if s > 1 and prev.is_file():
-                model = load_init(prev, s)
+                model = load_init(prev, s, fresh=fresh)
             else:
                 if s > 1:
                     log.warning("stage %d starts without a stage-%d checkpoint (%s)", s, s - 1, prev)
@@ -609,7 +614,7 @@ def train(stage: int | str, config: TrainConfig, out_dir: str | Path, *, resume:
 
 
 def sweep_w9(config: TrainConfig, values: list[float], out_dir: str | Path, *,
-             stage2_checkpoint: str | Path) -> dict:
+             stage2_checkpoint: str | Path, fresh: bool = False) -> dict:
     """Choose w9 on the VALIDATION split: train stage 3 from ``stage2_checkpoint`` once per
     value (in ``out_dir/w9_<v>``) and score val AbsRel + val TGM (unweighted, nepers);
     the lowest score wins. Test seeds are never used."""
@@ -617,7 +622,7 @@ def sweep_w9(config: TrainConfig, values: list[float], out_dir: str | Path, *,
     scores = {}
     for v in values:
         cfg = replace(config, weights=replace(config.weights, w9=float(v)))
-        r = train(3, cfg, out_dir / f"w9_{v:g}", init_checkpoint=stage2_checkpoint)
+        r = train(3, cfg, out_dir / f"w9_{v:g}", init_checkpoint=stage2_checkpoint, fresh=fresh)
         val = r["stages"][3]["metrics"]["val"]
         scores[float(v)] = float(val["abs_rel"] + val.get("tgm", 0.0))
     best = min(scores, key=scores.get)
@@ -641,6 +646,9 @@ def main_train(argv: list[str] | None = None) -> int:
     p.add_argument("--sweep-w9", type=float, nargs="+", default=None,
                    help="choose w9 on the validation split (needs OUT/stage2.pt)")
     p.add_argument("--init", default=None, help="checkpoint to start a later stage from")
+    p.add_argument("--fresh", action="store_true",
+                   help="with --init: the modules this stage trains start from their initialisation even "
+                        "where the checkpoint has them (retrain Stage 3 of a finished calibrator)")
     p.add_argument("--prior-weights", type=float, nargs=3, default=None, metavar=("SIM", "MAP", "ONNX"),
                    help="prior mixture per clip: simulated, map, onnx (relative weights)")
     p.add_argument("--onnx-prior", default=None, help="ONNX prior model for the onnx share (e.g. FastDepth)")
@@ -656,11 +664,14 @@ def main_train(argv: list[str] | None = None) -> int:
         kw["priors"] = PriorMixConfig(weights=tuple(a.prior_weights), onnx_path=a.onnx_prior)
     cfg = TrainConfig(**kw)
     if a.sweep_w9:
-        r = sweep_w9(cfg, a.sweep_w9, Path(a.out) / "w9_sweep", stage2_checkpoint=a.init or Path(a.out) / "stage2.pt")
+        r = sweep_w9(cfg, a.sweep_w9, Path(a.out) / "w9_sweep", stage2_checkpoint=a.init or Path(a.out) / "stage2.pt",
+                     fresh=a.fresh)
         log.info("w9 sweep: %s", r)
         return 0
     stage = "all" if a.stage == "all" else int(a.stage)
-    r = train(stage, cfg, a.out, resume=a.resume, init_checkpoint=a.init)
+    if a.fresh and not a.init:
+        raise ConfigError("ride train --fresh needs --init (the checkpoint whose frozen modules to keep)")
+    r = train(stage, cfg, a.out, resume=a.resume, init_checkpoint=a.init, fresh=a.fresh)
     log.info("done: %s", r.get("checkpoint"))
     return 0
 

@@ -10,9 +10,9 @@ from models.calibrator import RideCalibrator
 from models.data import clip_step_inputs
 from models.losses import (exclusion_mask, focal_bce, loss_tgm, masked_mean, oracle_alpha,
                            smooth_l1)
-from models.train import (TrainConfig, epoch_batches, load_checkpoint, make_checkpoint, make_dataset,
-                          load_init, read_checkpoint, save_checkpoint, sequence_roots, set_trainable, stage1_loss,
-                          stage2_loss, stage3_chunk, train)
+from models.train import (STAGE_MODULES, TrainConfig, epoch_batches, load_checkpoint, load_init, main_train,
+                          make_checkpoint, make_dataset, read_checkpoint, save_checkpoint, sequence_roots,
+                          set_trainable, stage1_loss, stage2_loss, stage3_chunk, train)
 from ride.errors import ConfigError
 
 torch.set_num_threads(2)
@@ -217,6 +217,33 @@ def test_load_init_keeps_frozen_modules_and_refreshes_changed_ones(cfg, tmp_path
     bad = save_checkpoint({**ck, "state_dict": sd_bad}, tmp_path / "bad.pt")
     with pytest.raises(ConfigError, match="cannot start stage 3"):
         load_init(bad, 3)
+
+
+def test_load_init_fresh_restarts_the_stage_of_a_finished_checkpoint(cfg, tmp_path):
+    # a Stage-3 checkpoint (trained memory/temporal): --fresh keeps the frozen modules exactly
+    # and starts the Stage-3 modules from their initialisation, not from the trained values
+    torch.manual_seed(3)
+    model = RideCalibrator()
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.split(".")[0] in STAGE_MODULES[3]:
+                p.add_(1.0)                                              # "trained" away from init
+    path = save_checkpoint(make_checkpoint(model, cfg, 3, {}), tmp_path / "stage3.pt")
+    kept, restarted = load_init(path, 3), load_init(path, 3, fresh=True)
+    for k, v in model.state_dict().items():
+        top = k.split(".")[0]
+        if top in STAGE_MODULES[3]:
+            assert torch.equal(kept.state_dict()[k], v), k
+            if k in dict(model.named_parameters()):
+                assert not torch.equal(restarted.state_dict()[k], v), k
+        else:
+            assert torch.equal(restarted.state_dict()[k], v), k
+    assert float(restarted.temporal.history_skip.detach()) == 1.0
+
+
+def test_fresh_needs_init(tmp_path):
+    with pytest.raises(ConfigError, match="--fresh needs --init"):
+        main_train(["--stage", "3", "--fresh", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o")])
 
 
 def test_train_all_and_resume(cfg, roots, tmp_path):
