@@ -331,9 +331,13 @@ def evaluate_depth(seq,                                  # ride.sequence.Sequenc
                    outage: tuple[int, int] | None = None,  # (start, length) in sequence indices
                    matcher: str = DEFAULT_MATCHER,       # reloc mode only
                    progress: bool = False,
+                   observer: Callable[[dict], None] | None = None,  # sees every method's output
                    ) -> dict:
     """Run every method over ``frames`` on the same prior, anchors and flow; score them (module
-    docstring). Returns a JSON-ready dict::
+    docstring). ``observer``, when given, is called after each method's step with
+    {"index", "method", "depth", "valid", "depth_gt", "corr"} (corr: the Eq. 17 correspondences
+    (b_t, m_b) to the previous evaluated frame, None on the first), for diagnostics that need
+    the outputs themselves (docs/scripts/tge_spectrum.py). Returns a JSON-ready dict::
 
         {"sequence", "prior", "anchors", "simulated_prior", "aggregation", "config",
          "frames": [{"index", "outage", "n_anchors", "n_heldout", ["reloc_status"],
@@ -386,6 +390,9 @@ def evaluate_depth(seq,                                  # ride.sequence.Sequenc
                                      "coverage": _json_float(fm["coverage"]), "n_scored": fm["n_scored"],
                                      "heldout": _json_float(ho), "tge": _json_float(tg)}
             prev[name] = (depth, valid)
+            if observer is not None:
+                observer({"index": i, "method": name, "depth": depth, "valid": valid, "depth_gt": depth_gt,
+                          "corr": corr})
         prev_ref, prev_T_cw = depth_gt, T_gt
         per_frame.append(info)
         log.debug("frame %d: %d anchors", i, info["n_anchors"])

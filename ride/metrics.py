@@ -211,6 +211,17 @@ def tge(depth_t: np.ndarray,        # [H, W] m, method output D_t
     is), ``in_bounds``, the method's own valid output in both frames (read the same way), and
     ``common_mask``. Returns None if Ω_temp is empty.
     """
+    err, omega = tge_residual(depth_t, depth_prev, valid_t, valid_prev, ref_t, ref_prev, backward_flow,
+                              in_bounds, common_mask)
+    return float(np.mean(np.abs(err[omega]))) if omega.any() else None
+
+
+def tge_residual(depth_t: np.ndarray, depth_prev: np.ndarray, valid_t: np.ndarray, valid_prev: np.ndarray,
+                 ref_t: np.ndarray, ref_prev: np.ndarray, backward_flow: np.ndarray, in_bounds: np.ndarray,
+                 common_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The per-pixel terms of ``tge`` (same arguments): (Δ_t(D, u) − Δ_t(D*, u) [H, W] float64,
+    0 outside Ω_temp; Ω_temp [H, W] bool). For diagnostics that look at where the error sits
+    (docs/scripts/tge_spectrum.py)."""
     arrays = {"depth_t": depth_t, "depth_prev": depth_prev, "valid_t": valid_t, "valid_prev": valid_prev,
               "ref_t": ref_t, "ref_prev": ref_prev, "in_bounds": in_bounds}
     if common_mask is not None:
@@ -237,8 +248,6 @@ def tge(depth_t: np.ndarray,        # [H, W] m, method output D_t
              & arrays["valid_t"].astype(bool) & positive(dt) & d_ok & np.isfinite(flow).all(axis=-1))
     if common_mask is not None:
         omega &= arrays["common_mask"].astype(bool)
-    if not omega.any():
-        return None
-    delta_d = np.log(dt[omega]) - np.log(d_warp[omega])
-    delta_ref = np.log(rt[omega]) - np.log(r_warp[omega])
-    return float(np.mean(np.abs(delta_d - delta_ref)))
+    err = np.zeros(shape, np.float64)
+    err[omega] = (np.log(dt[omega]) - np.log(d_warp[omega])) - (np.log(rt[omega]) - np.log(r_warp[omega]))
+    return err, omega

@@ -141,6 +141,25 @@ class TestEvaluateRgbd:
         assert m["tge"] == pytest.approx(0.0, abs=1e-6) and m["tge_pairs"] == 3
         assert m["heldout"] < 1e-6
 
+    def test_observer_sees_every_output_and_its_tge_terms(self, world):
+        # the observer gets each method's output per frame; rebuilding Eq. 17 from it with
+        # ride.metrics.tge_residual gives the harness's own per-frame TGE exactly
+        from ride.metrics import tge_residual
+        seq, _ = world
+        seen: list[dict] = []
+        frames = [0, 1, 2, 3]
+        r = evaluate_depth(seq, prior_spec="simulated", anchors="rgbd", methods=BASELINES[:2], frames=frames,
+                           observer=seen.append)
+        assert [(o["index"], o["method"]) for o in seen] == [(i, m) for i in frames for m in BASELINES[:2]]
+        assert seen[0]["corr"] is None and all(o["corr"] is not None for o in seen[2:])
+        for k in range(2, len(seen)):
+            o, p = seen[k], seen[k - 2]
+            e, om = tge_residual(o["depth"], p["depth"], o["valid"], p["valid"], o["depth_gt"], p["depth_gt"],
+                                 o["corr"][0], o["corr"][1])
+            want = r["frames"][k // 2]["methods"][o["method"]]["tge"]
+            assert om.any() and np.abs(e[om]).mean() == pytest.approx(want, rel=1e-12)
+            assert np.all(e[~om] == 0.0)
+
     def test_unknown_method_and_duplicate_registration(self, world):
         seq, _ = world
         with pytest.raises(ConfigError, match="did you mean 'robust_scale'"):
