@@ -253,6 +253,8 @@ class FrameSample:
     flow_in_bounds: np.ndarray   # [H, W] bool m_b (False when missing)
     anchors: AnchorSample
     prior_factor: float = 1.0    # prior_flicker: the multiplicative factor applied to P_t
+    tgm_backward: np.ndarray | None = None  # [H, W, 2] float32 px: reference correspondences to t−1 (L_TGM only)
+    tgm_ok: np.ndarray | None = None        # [H, W] bool: where they are defined (static, visible, in bounds)
 
 
 def _empty_anchors(a: AnchorSample) -> AnchorSample:
@@ -386,7 +388,8 @@ def frames_to_tensors(frames: list[FrameSample]) -> dict[str, torch.Tensor]:
     """Stack a clip's frames along a leading time axis T (keys of ``clip_step_inputs`` plus targets):
     image [T, 3, H, W] in [0, 1], prior / floor_mask [T, 1, H, W], flow_backward [T, 2, H, W],
     flow_confidence / flow_in_bounds [T, 1, H, W], depth_gt / depth_valid [T, 1, H, W],
-    prior_factor [T] and the padded anchors of ``anchors_to_tensors`` with a T axis."""
+    prior_factor [T], the padded anchors of ``anchors_to_tensors`` with a T axis, and with
+    reference correspondences tgm_backward [T, 2, H, W] / tgm_ok [T, 1, H, W]."""
     per = []
     for f in frames:
         d = anchors_to_tensors(f.anchors)
@@ -399,7 +402,12 @@ def frames_to_tensors(frames: list[FrameSample]) -> dict[str, torch.Tensor]:
         d["depth_gt"] = torch.from_numpy(f.depth_gt)[None]
         d["depth_valid"] = d["depth_gt"] > 0
         d["prior_factor"] = torch.tensor(f.prior_factor, dtype=torch.float32)
+        if f.tgm_backward is not None:
+            d["tgm_backward"] = torch.from_numpy(f.tgm_backward).permute(2, 0, 1).contiguous()
+            d["tgm_ok"] = torch.from_numpy(f.tgm_ok)[None]
         per.append(d)
+    if len({frozenset(d) for d in per}) != 1:
+        raise ConfigError("frames_to_tensors: every frame of a clip needs the same fields (tgm_backward)")
     return {k: torch.stack([d[k] for d in per]) for k in per[0]}
 
 
@@ -413,6 +421,7 @@ def clip_step_inputs(batch: dict[str, torch.Tensor], t: int) -> CalibratorInputs
 
 
 PRIOR_KINDS = ("simulated", "map", "onnx")
+TGM_CORRESPONDENCES = ("flow", "reference")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -439,12 +448,16 @@ class ClipConfig:
     chunks: ChunkCaseConfig | None = None  # Stage-3 case mixture; None = clean clips (Stages 1–2)
     priors: PriorMixConfig = field(default_factory=PriorMixConfig)
     cache: bool = True                    # prior / flow per frame to <seq>/train_cache/*.npz
+    tgm_correspondences: str = "flow"     # L_TGM pairs: "flow" (the input b_t) | "reference" (depth + poses)
 
     def __post_init__(self) -> None:
         for name in ("clip_len", "clip_stride"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ConfigError(f"clips.{name} must be an int >= 1, got {v!r}")
+        if self.tgm_correspondences not in TGM_CORRESPONDENCES:
+            raise ConfigError(f"clips.tgm_correspondences must be one of {TGM_CORRESPONDENCES}, "
+                              f"got {self.tgm_correspondences!r}")
 
 
 class ClipDataset(torch.utils.data.Dataset):
@@ -541,6 +554,21 @@ class ClipDataset(torch.utils.data.Dataset):
 
         return self._cached(si, f"flow_{t:06d}", run)
 
+    def _reference_correspondences(self, si: int, t: int, depth: np.ndarray, depth_prev: np.ndarray | None,
+                                   top: int, left: int) -> tuple[np.ndarray, np.ndarray]:
+        """(b*_t [h, w, 2], ok [h, w]) of the cropped frame t against t−1 from the reference depth
+        and poses (``ride.flow.flow_from_depth``, as the evaluation's Eq. 17 pairs); none on a
+        clip's first frame (L_TGM does not use it)."""
+        if depth_prev is None:
+            return np.zeros(depth.shape + (2,), np.float32), np.zeros(depth.shape, bool)
+        from ride.flow import flow_from_depth
+        from ride.geometry import invert_pose
+        seq = self.seqs[si]
+        K = np.array(seq.camera.K, np.float64)
+        K[0, 2] -= left
+        K[1, 2] -= top
+        return flow_from_depth(depth, K, seq[t - 1].T_cw, invert_pose(seq[t].T_cw), depth_prev=depth_prev)
+
     def load_frames(self, si: int, end: int, rng: np.random.Generator, prior_kind: str) -> list[FrameSample]:
         """The clean clip ending at ``end`` of sequence si, anchors drawn with rng."""
         seq, cfg = self.seqs[si], self.config
@@ -550,18 +578,23 @@ class ClipDataset(torch.utils.data.Dataset):
         prev = seq.load_rgb(start - 1)[crop] if start >= 1 else None
         state = self._backend(prior_kind, si).init_state()
         frames = []
+        depth_prev = None
         for t in range(start, end + 1):
             rgb_full, depth_full = seq.load_rgb(t), seq.load_depth(t)
             p, state = self._prior(si, t, prior_kind, rgb_full, depth_full, state)
             rgb, depth = np.ascontiguousarray(rgb_full[crop]), np.ascontiguousarray(depth_full[crop])
             depth = np.where(valid_depth(depth, cfg.anchors), depth, 0.0).astype(np.float32)
             fl = self._flow(si, t, rgb, prev)
+            tgm_b = tgm_ok = None
+            if cfg.tgm_correspondences == "reference":
+                tgm_b, tgm_ok = self._reference_correspondences(si, t, depth, depth_prev, top, left)
             frames.append(FrameSample(rgb=rgb, depth_gt=depth, prior=np.ascontiguousarray(p["prior"][crop]),
                                       floor_mask=np.ascontiguousarray(p["floor_mask"][crop]),
                                       flow_backward=fl["backward"], flow_confidence=fl["confidence"],
                                       flow_in_bounds=fl["in_bounds"],
-                                      anchors=build_anchor_sample(rgb, depth, rng, cfg.anchors)))
-            prev = rgb
+                                      anchors=build_anchor_sample(rgb, depth, rng, cfg.anchors),
+                                      tgm_backward=tgm_b, tgm_ok=tgm_ok))
+            prev, depth_prev = rgb, depth
         return frames
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
@@ -582,6 +615,7 @@ class ClipDataset(torch.utils.data.Dataset):
 
 
 __all__ = ["AnchorProtocolConfig", "AnchorSample", "CHUNK_KINDS", "ChunkCaseConfig", "ClipConfig", "ClipDataset",
-           "FrameSample", "PRIOR_KINDS", "PriorMixConfig", "anchors_to_tensors", "build_anchor_sample",
+           "FrameSample", "PRIOR_KINDS", "PriorMixConfig", "TGM_CORRESPONDENCES", "anchors_to_tensors",
+           "build_anchor_sample",
            "clip_step_inputs", "crop_box", "dropout_and_cap", "frames_to_tensors", "make_chunk_case",
            "sample_anchor_candidates", "sample_chunk_kind", "split_anchors", "split_seeds", "valid_depth"]

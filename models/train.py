@@ -32,7 +32,8 @@ from tqdm.auto import tqdm
 
 from models import losses as L
 from models.calibrator import CalibratorConfig, RideCalibrator
-from models.data import ChunkCaseConfig, ClipConfig, ClipDataset, PriorMixConfig, clip_step_inputs, split_seeds
+from models.data import (TGM_CORRESPONDENCES, ChunkCaseConfig, ClipConfig, ClipDataset, PriorMixConfig,
+                         clip_step_inputs, split_seeds)
 from models.losses import LossWeights
 from models.reliability import anchor_residuals
 from models.scale_memory import cauchy_weights, scale_from_weights
@@ -66,6 +67,7 @@ class TrainConfig:
     batch_size: int = 4                            # clips per step (stages 1–2)
     batch_size_stage3: int = 2                     # sequences per TBPTT step
     chunk_len: int = 5                             # TBPTT chunk = clip length in stage 3
+    tgm_correspondences: str = "flow"              # L_TGM pairs: input flow b_t | "reference" depth + poses
     lr: float = 1e-3
     weight_decay: float = 1e-2
     weights: LossWeights = field(default_factory=LossWeights)
@@ -91,6 +93,9 @@ class TrainConfig:
             raise ConfigError(f"train: lr > 0 and weight_decay >= 0, got {self.lr}, {self.weight_decay}")
         if self.n_frames < self.chunk_len:
             raise ConfigError(f"train.n_frames ({self.n_frames}) must be >= chunk_len ({self.chunk_len})")
+        if self.tgm_correspondences not in TGM_CORRESPONDENCES:
+            raise ConfigError(f"train.tgm_correspondences must be one of {TGM_CORRESPONDENCES}, "
+                              f"got {self.tgm_correspondences!r}")
 
 
 # ------------------------------------------------------------------ config (de)serialisation
@@ -252,7 +257,8 @@ def make_dataset(stage: int, roots: list[Path], config: TrainConfig, *, seed: in
     the case mixture (outages, flicker, ...) unless ``cases`` is False (clean validation)."""
     if stage == 3:
         cc = ClipConfig(clip_len=config.chunk_len, clip_stride=config.chunk_len,
-                        chunks=ChunkCaseConfig() if cases else None, priors=config.priors)
+                        chunks=ChunkCaseConfig() if cases else None, priors=config.priors,
+                        tgm_correspondences=config.tgm_correspondences)
     else:
         cc = ClipConfig(clip_len=1, clip_stride=1, priors=config.priors)
     return ClipDataset(roots, cc, seed=seed)
@@ -403,10 +409,14 @@ def stage3_chunk(model: RideCalibrator, batch: dict, state: CalibratorState, w: 
             acc["dtmp"].append(L.loss_abs_mean(out.delta_tmp))
             acc["localmean"].append(L.loss_localmean(out.delta_tmp))
             acc["drift"].append(L.loss_drift(out.drift))
-            errs.append((log_d - log_gt, valid & gt_ok, x.flow))
+            if "tgm_backward" in batch:  # reference correspondences (depth + poses), weight 1 where defined
+                pair = (batch["tgm_backward"][:, t], batch["tgm_ok"][:, t].to(log_d.dtype))
+            else:                        # the input flow b_t, weighted by its confidence c_t
+                pair = (x.flow.backward, x.flow.confidence)
+            errs.append((log_d - log_gt, valid & gt_ok, pair))
             preds.append((log_d.detach(), valid))
-        tgm = [L.loss_tgm(errs[t][0], errs[t - 1][0], errs[t][1], errs[t - 1][1], errs[t][2].backward,
-                          errs[t][2].confidence, MIN_FLOW_CONF) for t in range(1, T)]
+        tgm = [L.loss_tgm(errs[t][0], errs[t - 1][0], errs[t][1], errs[t - 1][1], errs[t][2][0],
+                          errs[t][2][1], MIN_FLOW_CONF) for t in range(1, T)]
     finally:
         cap.close()
     mean = lambda xs: torch.stack(xs).mean()  # noqa: E731
@@ -652,6 +662,8 @@ def main_train(argv: list[str] | None = None) -> int:
     p.add_argument("--prior-weights", type=float, nargs=3, default=None, metavar=("SIM", "MAP", "ONNX"),
                    help="prior mixture per clip: simulated, map, onnx (relative weights)")
     p.add_argument("--onnx-prior", default=None, help="ONNX prior model for the onnx share (e.g. FastDepth)")
+    p.add_argument("--tgm-corr", default=None, choices=list(TGM_CORRESPONDENCES),
+                   help="L_TGM correspondences: the input flow (default) or the reference depth + poses")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     kw: dict = {"data_root": a.data, "n_seeds": a.n_seeds, "n_frames": a.n_frames,
@@ -660,6 +672,8 @@ def main_train(argv: list[str] | None = None) -> int:
         kw["epochs"] = tuple(a.epochs)
     if a.w9 is not None:
         kw["weights"] = replace(LossWeights(), w9=a.w9)
+    if a.tgm_corr is not None:
+        kw["tgm_correspondences"] = a.tgm_corr
     if a.prior_weights is not None:
         kw["priors"] = PriorMixConfig(weights=tuple(a.prior_weights), onnx_path=a.onnx_prior)
     cfg = TrainConfig(**kw)

@@ -1,5 +1,7 @@
 """models/data.py and models/outliers.py: the training-data protocol on a tiny synthetic world."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -7,7 +9,8 @@ import torch
 from models import RideCalibrator
 from models.data import (AnchorProtocolConfig, ChunkCaseConfig, ClipConfig, ClipDataset,
                          PriorMixConfig, bilinear_depth, build_anchor_sample, clip_step_inputs, dropout_and_cap,
-                         make_chunk_case, sample_anchor_candidates, sample_chunk_kind, split_anchors, split_seeds)
+                         frames_to_tensors, make_chunk_case, sample_anchor_candidates, sample_chunk_kind,
+                         split_anchors, split_seeds)
 from models.outliers import OutlierConfig, OutlierKind, inject_outliers
 from ride.errors import ConfigError
 from ride.sequence import Sequence
@@ -214,3 +217,27 @@ def test_clip_dataset_feeds_calibrator(seq_root):
     # untrained modules, but α comes from the anchors and |δ_sp|, |δ_tmp| < 0.3: depth is metric
     err = (out.depth[ok].log() - gt[ok].log()).abs().median()
     assert err < 0.3, float(err)
+
+
+def test_reference_correspondences_for_tgm(seq_root):
+    # L_TGM pairs from the reference depth and poses (ClipConfig.tgm_correspondences = "reference"):
+    # none on the clip's first frame; elsewhere they cover most of the (cropped: 160×120 → 160×112,
+    # principal point shifted) frame and agree with the DIS flow of the same pair, which is
+    # accurate on these textured worlds (median |b* − b| well under a pixel)
+    ds = ClipDataset([seq_root], ClipConfig(cache=False, tgm_correspondences="reference"), seed=0)
+    frames = ds.load_frames(0, 5, np.random.default_rng(0), "simulated")
+    assert not frames[0].tgm_ok.any() and np.all(frames[0].tgm_backward == 0)
+    for f in frames[1:]:
+        assert f.tgm_backward.shape == (112, 160, 2) and f.tgm_ok.mean() > 0.5
+        d = np.linalg.norm(f.tgm_backward - f.flow_backward, axis=-1)[f.tgm_ok & f.flow_in_bounds]
+        assert np.median(d) < 0.5, np.median(d)
+    out, idx = make_chunk_case("flow_failure", frames, np.random.default_rng(2))
+    assert all(out[t].tgm_ok.any() for t in idx)              # supervision survives the input failure
+    batch = frames_to_tensors(frames)
+    assert batch["tgm_backward"].shape == (5, 2, 112, 160) and batch["tgm_ok"].dtype == torch.bool
+    plain = replace(frames[1], tgm_backward=None, tgm_ok=None)
+    assert "tgm_backward" not in frames_to_tensors([plain])
+    with pytest.raises(ConfigError, match="same fields"):
+        frames_to_tensors([frames[1], plain])                 # a clip is all-or-none
+    with pytest.raises(ConfigError, match="tgm_correspondences"):
+        ClipConfig(tgm_correspondences="gt")

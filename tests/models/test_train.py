@@ -143,6 +143,28 @@ def test_stage3_overfits_fixed_chunk_and_detaches(cfg, roots):
     assert bool(state.initialised.all()) and bool(state.has_prev.all())
 
 
+def test_stage3_tgm_uses_reference_correspondences_when_the_batch_has_them(cfg, roots):
+    # the same chunk with "reference" pairs: only the L_TGM term changes; with the pairs masked
+    # out everywhere it is exactly 0 (no correspondence, no temporal penalty)
+    torch.manual_seed(0)
+    ref_cfg = replace(cfg, tgm_correspondences="reference")
+    batch = torch.utils.data.default_collate([make_dataset(3, roots["train"], ref_cfg, seed=0, cases=False)[0]])
+    flow_batch = {k: v for k, v in batch.items() if not k.startswith("tgm_")}
+    model = RideCalibrator().eval()
+    B, T, _, H, W = batch["image"].shape
+    with torch.no_grad():
+        _, t_ref, _, _ = stage3_chunk(model, batch, model.init_state(B, H, W), cfg.weights)
+        _, t_flow, _, _ = stage3_chunk(model, flow_batch, model.init_state(B, H, W), cfg.weights)
+        _, t_none, _, _ = stage3_chunk(model, {**batch, "tgm_ok": torch.zeros_like(batch["tgm_ok"])},
+                                       model.init_state(B, H, W), cfg.weights)
+    assert float(t_ref["tgm"]) > 0 and float(t_ref["tgm"]) != float(t_flow["tgm"])
+    assert float(t_none["tgm"]) == 0.0
+    for k in ("S_last", "alpha", "proposal", "utility"):
+        assert float(t_ref[k]) == pytest.approx(float(t_flow[k]), rel=1e-6), k
+    with pytest.raises(ConfigError, match="tgm_correspondences"):
+        TrainConfig(tgm_correspondences="depth")
+
+
 def test_stage3_batches_are_contiguous_chunks(cfg, roots):
     ds = make_dataset(3, roots["train"], cfg, seed=0)
     b = epoch_batches(3, ds, replace(cfg, steps_per_epoch=None), 0)
