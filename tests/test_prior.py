@@ -424,6 +424,22 @@ class TestFastDepth:
         assert np.mean(errs) < 0.2, np.round(errs, 3)
         assert max(errs) < 0.25, np.round(errs, 3)
 
+    def test_quantized_graph_runs_exactly_on_every_cpu(self, fastdepth, icl):
+        # FastDepth is a QDQ int8 graph. The backend keeps its QDQ pairs unfused
+        # (OnnxPriorConfig.exact_qdq), so it equals onnxruntime with no graph optimisation at all
+        # (the graph's own float semantics) whatever the CPU; the fused u8s8 kernels saturate on
+        # AVX2-only CPUs (ICL frame 200, uniform-median AbsRel 0.50 on such a machine, 0.19 exact).
+        import onnxruntime as ort
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        reference = make_prior(f"onnx:{shared_path(*FASTDEPTH)}", intra_op_threads=2)
+        reference._session = ort.InferenceSession(str(shared_path(*FASTDEPTH)), sess_options=opts,
+                                                  providers=["CPUExecutionProvider"])
+        for img, gt, i in icl:
+            got, want = fastdepth.run(img, None)[0], reference.run(img, None)[0]
+            np.testing.assert_allclose(got.raw, want.raw, rtol=1e-5, atol=1e-6, err_msg=f"frame {i}")
+            assert scaled_absrel(got.prior, gt, np.ones_like(gt, bool))[0] < 0.25, i
+
     def test_inverse_depth_ordering_agrees_with_gt(self, fastdepth, icl):
         # Of random pixel pairs whose GT depths differ by > 25 %, the share that R_t orders the
         # same way (nearer = larger); measured 0.66-0.92 per frame (median 0.85). Whole-frame

@@ -11,6 +11,15 @@ JSON (schema in docs/prior.md). The sidecar of ``model.onnx`` is looked up, firs
 
 The session is created once per backend with explicitly chosen providers; a requested provider
 that onnxruntime does not deliver is an error, never a quiet fallback to CPU.
+
+Quantized (QDQ) models run exactly, the same on every CPU (``OnnxPriorConfig.exact_qdq``).
+onnxruntime fuses QuantizeLinear/DequantizeLinear around Conv and MatMul into integer kernels;
+on x86 CPUs without VNNI (AVX2 only, as the AMD EPYC machines here) its u8s8 kernels add
+pairwise products in 16 bits and saturate (VPMADDUBSW), so the int8 FastDepth prior came out
+differently on an AVX2 machine than on the Intel Xeon (VNNI) machines of earlier runs, and badly
+wrong on some frames (ICL frame 200, uniform-median AbsRel 0.50 instead of 0.19). Not fusing
+them computes in float on the dequantized tensors, which is the graph's own definition:
+FastDepth 224×224 costs ~28 ms instead of ~21 ms on this 2-core machine (docs/prior.md).
 """
 
 from __future__ import annotations
@@ -42,12 +51,15 @@ _OPTIONAL = ("multiple_of", "long_side", "batch_dims", "state_inputs", "state_ou
              "description", "provenance")
 _STATE_KEYS = ("name", "shape", "dtype")
 _VALID_WEIGHT_MIN = 0.5  # upsampling: a pixel is valid where ≥ half its bilinear weight is valid
+# the onnxruntime graph transformer that fuses QDQ pairs into (saturating) integer kernels
+QDQ_FUSION_OPTIMIZERS = ("QDQSelectorActionTransformer",)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class OnnxPriorConfig:
     providers: tuple[str, ...] = ("CPUExecutionProvider",)  # onnxruntime providers, in order
     intra_op_threads: int = 0                                # 0 = onnxruntime's default
+    exact_qdq: bool = True   # quantized graphs in float on dequantized tensors (module docstring)
 
     def __post_init__(self) -> None:
         if isinstance(self.providers, str) or not self.providers or \
@@ -55,6 +67,8 @@ class OnnxPriorConfig:
             raise ConfigError(f"prior.providers must be a non-empty sequence of provider names, got {self.providers!r}")
         if not isinstance(self.intra_op_threads, int) or self.intra_op_threads < 0:
             raise ConfigError(f"prior.intra_op_threads must be an int ≥ 0, got {self.intra_op_threads!r}")
+        if not isinstance(self.exact_qdq, bool):
+            raise ConfigError(f"prior.exact_qdq must be a bool, got {self.exact_qdq!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -286,7 +300,8 @@ class OnnxPrior:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = self.config.intra_op_threads
         try:
-            sess = ort.InferenceSession(str(self.model_path), sess_options=opts, providers=list(self.config.providers))
+            sess = ort.InferenceSession(str(self.model_path), sess_options=opts, providers=list(self.config.providers),
+                                        disabled_optimizers=list(QDQ_FUSION_OPTIMIZERS) if self.config.exact_qdq else None)
         except Exception as e:  # onnxruntime raises its own pybind exception types
             raise ModelUnavailableError(f"prior model {self.model_path} cannot be loaded by onnxruntime: {e}") from None
         got = sess.get_providers()
