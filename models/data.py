@@ -421,6 +421,9 @@ def clip_step_inputs(batch: dict[str, torch.Tensor], t: int) -> CalibratorInputs
 
 
 PRIOR_KINDS = ("simulated", "map", "onnx")
+# part of every cached prior's file name: bumped when a backend's numbers change, so a training
+# cache is never mixed across them (2: quantized ONNX priors run exactly, ride.prior.onnx_prior)
+PRIOR_CACHE_VERSION = 2
 TGM_CORRESPONDENCES = ("flow", "reference")
 
 
@@ -537,7 +540,8 @@ class ClipDataset(torch.utils.data.Dataset):
             return {"prior": out.prior, "floor_mask": out.floor_mask}
 
         if backend.init_state() is None:
-            return self._cached(si, f"prior_{backend.name.replace(':', '-').replace('/', '_')}_{t:06d}", run), None
+            name = f"prior_v{PRIOR_CACHE_VERSION}_{backend.name.replace(':', '-').replace('/', '_')}_{t:06d}"
+            return self._cached(si, name, run), None
         out, state = backend.run(rgb, state, frame_ctx=ctx)  # stateful: no cache, state from the clip start
         return {"prior": out.prior, "floor_mask": out.floor_mask}, state
 
