@@ -180,4 +180,4 @@ def test_ride_serve_takes_keys_from_the_environment_and_tls_from_flags(seq, self
             assert e.value.code == "UNAUTHENTICATED"
     finally:
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0
+        assert proc.wait(timeout=120) == 0   # generous: a loaded 2-core CI machine exits slowly

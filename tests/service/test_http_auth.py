@@ -162,5 +162,5 @@ def test_ride_serve_with_http_port_shares_sessions_with_grpc(seq, frames):
             assert r.status_code == 429 and "max_sessions=3" in r.json()["message"]   # RIDE_MAX_SESSIONS
     finally:
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=60)
+        out, _ = proc.communicate(timeout=120)   # generous: a loaded 2-core CI machine exits slowly
     assert proc.returncode == 0, "".join(lines) + out

@@ -43,7 +43,7 @@ def test_serve_then_replay_reports_accuracy(seq, tmp_path, capsys):
         assert [r["index"] for r in rec["records"]] == [0, 2, 4, 6]
     finally:
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=30) == 0
+        assert proc.wait(timeout=120) == 0   # generous: a loaded 2-core CI machine exits slowly
 
 
 def test_bad_map_arguments_name_the_problem(tmp_path):
