@@ -210,20 +210,22 @@ def load_init(path: str | Path, stage: int, *, fresh: bool = False) -> RideCalib
     later = {m for st, mods in STAGE_MODULES.items() if st >= stage for m in mods}
     own = model.state_dict()
     saved = ck["state_dict"]
-    restart = fresh
-    fresh = [k for k, v in own.items() if k.split(".")[0] in later
-             and (restart or k not in saved or saved[k].shape != v.shape)]
-    exact = {k: v for k, v in saved.items() if k not in fresh and not (restart and k.split(".")[0] in later)}
+    def trained_later(k: str) -> bool:
+        return k.split(".")[0] in later
+
+    init = [k for k, v in own.items() if trained_later(k)
+            and (fresh or k not in saved or saved[k].shape != v.shape)]
+    exact = {k: v for k, v in saved.items() if k not in init and not (fresh and trained_later(k))}
     try:
         missing, unknown = model.load_state_dict(exact, strict=False)
     except RuntimeError as e:
         raise ConfigError(f"checkpoint {path}: cannot start stage {stage} from it ({e})") from e
-    stale = [k for k in unknown if k.split(".")[0] not in later]
-    if [k for k in missing if k not in fresh] or stale:
+    stale = [k for k in unknown if not trained_later(k)]
+    if [k for k in missing if k not in init] or stale:
         raise ConfigError(f"checkpoint {path}: cannot start stage {stage} from it (missing "
-                          f"{sorted(set(missing) - set(fresh))}, unknown {sorted(stale)})")
-    if fresh:
-        log.info("stage %d from %s: freshly initialised %s", stage, path, fresh)
+                          f"{sorted(set(missing) - set(init))}, unknown {sorted(stale)})")
+    if init:
+        log.info("stage %d from %s: freshly initialised %s", stage, path, init)
     return model
 
 
