@@ -180,6 +180,10 @@ def serve_main(argv: list[str]) -> int:
     print(f"ride serve: {sorted(maps)} on {a.host}:{server.port} (gRPC, health SERVING{access})", flush=True)
     if http is not None:
         print(f"ride serve: HTTP on {http.server.url} (dashboard at /, API at /v1, /readyz, /metrics)", flush=True)
+    # SIGINT and SIGTERM both stop the server cleanly, also when the parent started it with
+    # SIGINT ignored (a background job of a non-interactive shell inherits SIG_IGN, and Python
+    # then installs no KeyboardInterrupt handler of its own)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         server.server.wait_for_termination()
