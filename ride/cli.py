@@ -126,13 +126,19 @@ def _cmd_reloc_eval(a: argparse.Namespace) -> int:
     config = LocalizerConfig(pnp=PnPConfig(method=a.pnp_method, refine=a.pnp_refine),
                              second_pass=a.second_pass)
     result["config"] = asdict(config)
-    mcfg = MatcherConfig(resize_max_px=a.resize_max_px or None) if a.resize_max_px is not None else None
+    overrides: dict = {}
+    if a.resize_max_px is not None:
+        overrides["resize_max_px"] = a.resize_max_px or None
+    if a.xfeat_top_k is not None:
+        overrides["xfeat_top_k"] = a.xfeat_top_k
+    mcfg = MatcherConfig(**overrides) if overrides else None
     result["matcher_config"] = asdict(mcfg or MatcherConfig())
     for name in names:
         matcher = make_matcher(name, mcfg)
         result["matchers"][name] = evaluate_matcher(seq, gmap, matcher, noise_t_m=a.noise_t,
                                                     noise_r_deg=a.noise_r, seed=a.seed, frames=frames,
                                                     config=config, progress=not a.quiet)
+        result["matchers"][name]["xfeat_top_k"] = getattr(matcher, "top_k", None)
     return _emit(format_table(result), result, a.json)
 
 
@@ -304,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     re_.add_argument("--max-frames", type=int, default=0)
     re_.add_argument("--resize-max-px", type=int, default=None,
                      help="matcher detection size (longer side, px); 0 = full resolution; default: the matcher config's")
+    re_.add_argument("--xfeat-top-k", type=int, default=None,
+                     help="XFeat keypoints per image; default: the matcher's own (2048 MNN, 1024 LighterGlue)")
     re_.add_argument("--pnp-method", default=PNP_DEFAULTS.method, help="sqpnp | epnp | iterative | usac_magsac | usac_accurate")
     re_.add_argument("--pnp-refine", default=PNP_DEFAULTS.refine, help="lm | vvs | none")
     re_.add_argument("--second-pass", action=argparse.BooleanOptionalAction, default=LOC_DEFAULTS.second_pass,

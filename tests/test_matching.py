@@ -258,6 +258,22 @@ class TestICL:
 
 
 class TestXFeat:
+    def test_top_k_defaults_per_matcher_and_config_overrides(self, matchers, photo):
+        """MNN keeps 2048 keypoints by default (docs/reloc.md: about twice the PnP inliers of 1024
+        at nearly the same cost), LighterGlue 1024 (its attention grows with top_k²); an explicit
+        xfeat_top_k wins for every XFeat matcher."""
+        from ride.matching.xfeat import XFEAT_LIGHTERGLUE_TOP_K, XFEAT_MNN_TOP_K
+
+        assert (XFEAT_MNN_TOP_K, XFEAT_LIGHTERGLUE_TOP_K) == (2048, 1024)
+        assert matchers["xfeat_mnn"].top_k == matchers["xfeat_mnn_torch"].top_k == XFEAT_MNN_TOP_K
+        assert matchers["xfeat_lighterglue"].top_k == XFEAT_LIGHTERGLUE_TOP_K
+        small = make_matcher("xfeat_mnn", MatcherConfig(xfeat_top_k=100))
+        assert small.top_k == 100
+        _, uv, desc = small._detect(photo, None, (H, W))
+        _, uv_all, _ = matchers["xfeat_mnn"]._detect(photo, None, (H, W))
+        assert len(uv) == len(desc) == 100 < len(uv_all)
+        np.testing.assert_array_equal(uv, uv_all[:100])  # the same ranking, cut earlier
+
     def test_detect_matches_reference(self, matchers, photo):
         """The fast detector (cv2.dilate NMS, mask before top-k) against XFeat.detectAndCompute."""
         import torch
@@ -266,8 +282,8 @@ class TestXFeat:
         with torch.inference_mode():
             kp, uv, desc = m._detect(photo, None, (H, W))
             x = torch.from_numpy(np.ascontiguousarray(photo.transpose(2, 0, 1)))[None].float() / 255
-            ref = m.xfeat.detectAndCompute(x, top_k=m.config.xfeat_top_k)[0]
-        assert len(kp) == len(ref["keypoints"]) == m.config.xfeat_top_k
+            ref = m.xfeat.detectAndCompute(x, top_k=m.top_k)[0]
+        assert len(kp) == len(ref["keypoints"]) == m.top_k
         ours = {tuple(p) for p in kp.numpy().astype(int).tolist()}
         theirs = {tuple(p) for p in ref["keypoints"].numpy().astype(int).tolist()}
         assert len(ours & theirs) >= 0.99 * len(theirs)  # only score ties at the cut may differ

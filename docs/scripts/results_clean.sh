@@ -4,15 +4,23 @@
 #   docs/scripts/results_clean.sh [CHECKPOINT] [OUT_DIR]
 # Same prerequisites as docs/scripts/results.sh; then docs/scripts/results_tables.py reads both.
 set -euo pipefail
+# MODES=reloc reruns only the reloc rows (e.g. after a front-end change); default: both modes.
 CKPT=${1:-models/checkpoints/ride_calibrator.pt}
 OUT=${2:-docs/results}
 FD=onnx:../shared/models/fastdepth/fastdepth_224.onnx
 M=ride,robust_scale_spatial,uniform_median,robust_scale,least_squares
-for mode in rgbd reloc; do
+for mode in ${MODES:-rgbd reloc}; do
   .venv/bin/ride eval ../shared/data/icl_livingroom1 --map runs/icl_every10.ply --prior "$FD" --anchors $mode \
     --every 2 --checkpoint "$CKPT" --methods $M --quiet --json "$OUT/clean_icl_fastdepth_$mode.json"
   for s in 1 9 15; do
     .venv/bin/ride eval runs/test_seeds/seed_$s --map runs/test_seeds/seed_$s/map.ply --prior "$FD" --anchors $mode \
       --every 1 --checkpoint "$CKPT" --methods $M --quiet --json "$OUT/clean_synth${s}_fastdepth_$mode.json"
   done
+done
+# Table 4: the ICL reloc route with the simulated prior (ground truth through the error model of
+# ride.prior.simulated) in place of FastDepth: what the calibrator reaches with a better prior.
+# PRIOR_STUDY= (empty) skips it.
+for prior in ${PRIOR_STUDY-simulated:7}; do
+  .venv/bin/ride eval ../shared/data/icl_livingroom1 --map runs/icl_every10.ply --prior "$prior" --anchors reloc \
+    --every 2 --checkpoint "$CKPT" --methods $M --quiet --json "$OUT/clean_icl_${prior%%:*}_reloc.json"
 done

@@ -135,6 +135,15 @@ def main() -> None:
             cf = common_frames(d)
             print_table(f"**{title}, prior {d['prior']}**", HEAD, lambda n: row(n, d["methods"][n], cf[n]),
                         d["methods"], ["ride", "ride_no_state"] + BASELINES)
+    d = load(root, "icl", "simulated", "reloc", "clean")
+    if d is not None:
+        print("\n### Table 4 — icl_livingroom1, reloc anchors, uninterrupted: the simulated prior in place of FastDepth\n")
+        print_table(f"**{DATASETS[0][1]}, prior {d['prior']}** ({d['config']['n_frames']} frames)", CLEAN_HEAD,
+                    lambda n: clean_row(label(n), d["methods"][n]), d["methods"])
+        r = d["methods"]["ride"]
+        ok = lambda c: "✓" if c else "✗"
+        print(f"Absolute bar with this prior: RIDE δ1 {r['delta1']:.4f} ({ok(r['delta1'] >= 0.93)} ≥ 0.93), "
+              f"AbsRel {r['abs_rel']:.4f} ({ok(r['abs_rel'] <= 0.09)} ≤ 0.09)\n")
     print("\n### Bars\n")
     print("Accuracy (Table 1, uninterrupted routes):\n")
     print("\n".join(checks))

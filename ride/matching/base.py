@@ -68,7 +68,9 @@ class MatcherConfig:
     sift_ratio: float = 0.8                # Lowe ratio: keep if d1 / d2 < ratio (L2)
     orb_ratio: float = 0.8                 # Lowe ratio on Hamming distances
     mutual_check: bool = True              # SIFT / ORB: keep only mutual nearest neighbours
-    xfeat_top_k: int = 1024                # XFeat keypoints per image (LighterGlue cost ∝ top_k²: 300 ms at 2048)
+    xfeat_top_k: int | None = None         # XFeat keypoints per image; None = the matcher's own default:
+                                           # 2048 for MNN (cost ~ flat in top_k, twice the anchors of 1024),
+                                           # 1024 for LighterGlue (cost ∝ top_k²: 300 ms at 2048). docs/reloc.md
     xfeat_detection_threshold: float = 0.05  # XFeat keypoint heatmap threshold (its default)
     xfeat_min_cossim: float = 0.82         # XFeat MNN: minimum descriptor cosine similarity (its default)
     lighterglue_min_score: float = 0.1     # LighterGlue match confidence threshold (its default)
@@ -89,8 +91,8 @@ class MatcherConfig:
             v = getattr(self, key)
             if not 0 < v <= 1:
                 raise ConfigError(f"matcher.{key} must be in (0, 1], got {v}")
-        if not 8 <= self.xfeat_top_k <= 100_000:
-            raise ConfigError(f"matcher.xfeat_top_k must be in [8, 100000], got {self.xfeat_top_k}")
+        if self.xfeat_top_k is not None and not 8 <= self.xfeat_top_k <= 100_000:
+            raise ConfigError(f"matcher.xfeat_top_k must be None or in [8, 100000], got {self.xfeat_top_k}")
         if not 0 < self.xfeat_detection_threshold < 1:
             raise ConfigError(f"matcher.xfeat_detection_threshold must be in (0, 1), got "
                               f"{self.xfeat_detection_threshold}")

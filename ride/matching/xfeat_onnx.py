@@ -25,7 +25,7 @@ import numpy as np
 from ride.errors import ConfigError, ModelUnavailableError
 from ride.matching.base import (Matches, MatcherConfig, detection_size, finish, in_mask, resize_image, to_full_res,
                                 to_gray, validate_pair)
-from ride.matching.xfeat import NMS_KERNEL, XFEAT_BLOCK_PX
+from ride.matching.xfeat import NMS_KERNEL, XFEAT_BLOCK_PX, XFEAT_MNN_TOP_K
 from ride.onnx_session import file_sha256, open_session
 
 log = logging.getLogger(__name__)
@@ -182,12 +182,13 @@ class XFeatMNNOnnxMatcher:
         if not isinstance(config, MatcherConfig):
             raise ConfigError(f"config must be a MatcherConfig, got {type(config).__name__}")
         self.config = config
+        self.top_k = config.xfeat_top_k or XFEAT_MNN_TOP_K
         self.onnx_path = Path(onnx_path) if onnx_path is not None else BACKBONE_ONNX
         self.manifest = load_manifest(self.onnx_path)
         self.session = _open_session(self.onnx_path, config.onnx_threads)
         log.info("%s: XFeat backbone %s (sha256 %s…) on %s, %s intra-op threads, top_k=%d", self.name,
                  self.onnx_path, self.manifest["sha256"][:12], self.session.get_providers(),
-                 config.onnx_threads or "default", config.xfeat_top_k)
+                 config.onnx_threads or "default", self.top_k)
 
     def backbone(self, img: np.ndarray  # [h, w, 3] uint8, sides multiples of 32
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -221,7 +222,7 @@ class XFeatMNNOnnxMatcher:
             return pos.astype(np.float32), uv, np.zeros((0, DESCRIPTOR_DIM), np.float32)
         # Reliability score = keypoint probability (nearest) × reliability map (bilinear), as XFeat.
         score = (sample_nearest(heat[..., None], pos, h, w) * sample_bilinear(rel, pos, h, w))[:, 0]
-        order = np.argsort(-score, kind="stable")[: self.config.xfeat_top_k]
+        order = np.argsort(-score, kind="stable")[: self.top_k]
         order = order[score[order] > 0]
         pos = pos[order]
         desc = l2_normalize(sample_bicubic(desc_map, pos, h, w))
