@@ -167,6 +167,7 @@ def _cmd_reloc_compare(a: argparse.Namespace) -> int:
 
 def _cmd_eval(a: argparse.Namespace) -> int:
     from ride.depth_eval import evaluate_depth, format_table
+    from ride.matching import MatcherConfig
     from ride.ply import read_ply
     from ride.sequence import Sequence
 
@@ -180,6 +181,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
                             gmap=read_ply(a.map) if a.map else None,
                             frames=list(range(0, len(seq), a.every)), seed=a.seed,
                             outage=tuple(a.outage) if a.outage else None, matcher=a.matcher,
+                            matcher_config=MatcherConfig(xfeat_top_k=a.xfeat_top_k) if a.xfeat_top_k else None,
                             progress=not a.quiet)
     return _emit(format_table(result), result, a.json)
 
@@ -339,6 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--every", type=int, default=1, help="evaluate every K-th frame")
     ev.add_argument("--outage", type=int, nargs=2, metavar=("START", "LEN"), help="frames without anchors")
     ev.add_argument("--matcher", default="xfeat_mnn", help="reloc mode's matcher")
+    ev.add_argument("--xfeat-top-k", type=int, default=None,
+                    help="reloc mode: XFeat keypoints per image; default: the matcher's own (2048 MNN, 1024 LighterGlue)")
     ev.add_argument("--checkpoint", help="a trained calibrator (models/train.py); adds methods ride, ride_no_state")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--quiet", action="store_true")

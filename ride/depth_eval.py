@@ -52,7 +52,7 @@ from ride.calibration.anchors import sample_bilinear
 from ride.errors import ConfigError, InvalidInputError
 from ride.flow import FlowConfig, FlowResult, compute_flow, flow_from_depth
 from ride.geometry import invert_pose
-from ride.matching import DEFAULT_MATCHER, make_matcher
+from ride.matching import DEFAULT_MATCHER, MatcherConfig, make_matcher
 from ride.metrics import frame_metrics, heldout_error, pooled_mean, tge, valid_depth_mask
 from ride.prior import FrameContext, PriorOutput, make_prior
 from ride.reloc import relocalize
@@ -276,14 +276,15 @@ def _mean(values: list[float | None]) -> float | None:
 class _Front:
     """Per-frame shared inputs: prior (with its state), anchors, flow."""
 
-    def __init__(self, seq, prior_spec: str, gmap, config: DepthEvalConfig, matcher: str):
+    def __init__(self, seq, prior_spec: str, gmap, config: DepthEvalConfig, matcher: str,
+                 matcher_config: MatcherConfig | None = None):
         self.seq, self.gmap, self.config = seq, gmap, config
         self.prior = make_prior(prior_spec)
         self.prior_state = self.prior.init_state()
         self.K = seq.camera.K
         self.matcher = None
         if config.anchors == "reloc":
-            self.matcher = make_matcher(matcher)
+            self.matcher = make_matcher(matcher, matcher_config)
         self.prev_image: np.ndarray | None = None
 
     def frame(self, i: int) -> tuple[FrameInputs, np.ndarray, RgbdAnchors | None, dict]:
@@ -330,6 +331,7 @@ def evaluate_depth(seq,                                  # ride.sequence.Sequenc
                    max_anchors: int = 256,
                    outage: tuple[int, int] | None = None,  # (start, length) in sequence indices
                    matcher: str = DEFAULT_MATCHER,       # reloc mode only
+                   matcher_config: MatcherConfig | None = None,  # reloc mode only; None = the defaults
                    progress: bool = False,
                    observer: Callable[[dict], None] | None = None,  # sees every method's output
                    ) -> dict:
@@ -357,7 +359,7 @@ def evaluate_depth(seq,                                  # ride.sequence.Sequenc
     frames = list(range(len(seq))) if frames is None else seq.check_frames(frames)
     if not frames:
         raise ConfigError("frames is empty")
-    front = _Front(seq, prior_spec, gmap, config, matcher)
+    front = _Front(seq, prior_spec, gmap, config, matcher, matcher_config)
     if gmap is None and front.prior.kind == "map":
         raise ConfigError("the map prior needs gmap (the metric 3DGS map)")
     for m in impls.values():
@@ -407,7 +409,8 @@ def evaluate_depth(seq,                                  # ride.sequence.Sequenc
         "aggregation": AGGREGATION,
         "config": {"seed": seed, "noise_t_m": noise_t_m, "noise_r_deg": noise_r_deg, "heldout_frac": heldout_frac,
                    "max_anchors": max_anchors, "outage": list(config.outage) if config.outage else None,
-                   "matcher": matcher if config.anchors == "reloc" else None, "n_frames": len(frames),
+                   "matcher": matcher if config.anchors == "reloc" else None,
+                   "xfeat_top_k": getattr(front.matcher, "top_k", None), "n_frames": len(frames),
                    "tge_occlusion_rel_tol": config.tge_occlusion_rel_tol},
         "frames": per_frame,
         "methods": summary,

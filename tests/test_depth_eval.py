@@ -181,3 +181,18 @@ def test_reloc_mode_with_sift(tmp_path):
         assert np.isfinite(m["tge"])
     with pytest.raises(ConfigError, match="gmap"):
         evaluate_depth(seq, prior_spec="simulated", anchors="reloc", methods=BASELINES)
+
+
+def test_reloc_mode_passes_the_matcher_config(tmp_path):
+    """matcher_config reaches the front end: a 40-keypoint XFeat budget leaves fewer anchors than
+    the default one, and the budget in use is recorded in the run's config."""
+    from ride.matching import MatcherConfig
+
+    root = generate_sequence(0, tmp_path, n_frames=2, width=320, height=240, n_gaussians=60_000, progress=False)
+    seq, gmap = Sequence(root), read_ply(root / "map.ply")
+    runs = {k: evaluate_depth(seq, prior_spec="simulated", anchors="reloc", methods=BASELINES[:1], gmap=gmap,
+                              matcher_config=None if k is None else MatcherConfig(xfeat_top_k=k))
+            for k in (None, 40)}
+    assert runs[None]["config"]["xfeat_top_k"] == 2048 and runs[40]["config"]["xfeat_top_k"] == 40
+    few, many = ([f["n_anchors"] for f in runs[k]["frames"]] for k in (40, None))
+    assert all(a <= 40 for a in few) and all(a > b for a, b in zip(many, few))

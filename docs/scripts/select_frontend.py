@@ -1,0 +1,104 @@
+"""Choose the XFeat keypoint budget (``MatcherConfig.xfeat_top_k``) and detection size
+(``resize_max_px``) of the reloc front end by their effect on depth, on the VALIDATION worlds
+only — never on the test seeds or ICL.
+
+    .venv/bin/python docs/scripts/select_frontend.py --data runs/train_data24 \
+        --variant k1024=1024 --variant k2048=2048 --variant k4096_full=4096:0 \
+        --checkpoint models/checkpoints/ride_calibrator.pt --json docs/results/selection_frontend_val.json
+
+A variant is NAME=TOP_K[:RESIZE_MAX_PX] (RESIZE 0 = detect at full resolution; default: the
+matcher config's 480 px). ``--data`` holds seed_<s>/ worlds (with map.ply) for the validation
+seeds of the training split: the training data (320×240) or the same worlds at 640×480
+(``ride synth --seed S --frames 60``).
+
+Per validation world and candidate, one ``evaluate_depth`` call in reloc mode (FastDepth prior,
+coarse poses 5 cm / 2° off, every ``--every``-th frame) scores RIDE and the per-frame baselines
+on the anchors that front end produced.
+
+The rule, fixed before any candidate was scored: the lowest mean RIDE AbsRel over the
+validation worlds wins (the keypoint budget only changes the anchors, so accuracy is what it is
+for); the issue's relative bars per world (select_checkpoint.bars) and δ1 are reported beside
+it. Front-end cost is not scored here: docs/reloc.md measures it (2048 and 4096 are within 10 %
+of 1024 for the MNN matcher).
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from select_checkpoint import BASELINES, FASTDEPTH, bars  # noqa: E402
+
+from models.data import split_seeds  # noqa: E402
+from models.eval_method import register_ride_methods  # noqa: E402
+from models.train import TrainConfig, load_checkpoint  # noqa: E402
+from ride.depth_eval import evaluate_depth  # noqa: E402
+from ride.matching import MatcherConfig  # noqa: E402
+from ride.ply import read_ply  # noqa: E402
+from ride.sequence import Sequence  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="training data root (seed_<s>/ folders)")
+    p.add_argument("--variant", action="append", required=True, metavar="NAME=TOP_K[:RESIZE_MAX_PX]")
+    p.add_argument("--checkpoint", default="models/checkpoints/ride_calibrator.pt")
+    p.add_argument("--every", type=int, default=2)
+    p.add_argument("--json", required=True)
+    a = p.parse_args(argv)
+    torch.set_num_threads(2)
+
+    register_ride_methods(load_checkpoint(a.checkpoint))
+    cfg = TrainConfig(data_root=a.data, n_seeds=24, n_frames=60)
+    val = split_seeds(cfg.n_seeds, cfg.split_fractions, shuffle_seed=cfg.split_shuffle_seed)["val"]
+    methods = ["ride"] + BASELINES
+    variants: dict[str, MatcherConfig] = {}
+    for v in a.variant:
+        name, spec = v.split("=", 1)
+        k, _, rs = spec.partition(":")
+        kw = {"xfeat_top_k": int(k)}
+        if rs:
+            kw["resize_max_px"] = int(rs) or None
+        variants[name] = MatcherConfig(**kw)
+    runs: dict[str, dict] = {}
+    for s in val:
+        root = Path(a.data) / f"seed_{s}"
+        seq, gmap = Sequence(root), read_ply(root / "map.ply")
+        for k, mcfg in variants.items():
+            r = evaluate_depth(seq, prior_spec=FASTDEPTH, anchors="reloc", methods=methods, gmap=gmap,
+                               frames=list(range(0, len(seq), a.every)), matcher_config=mcfg)
+            n_anchors = float(np.mean([f["n_anchors"] for f in r["frames"]]))
+            runs[f"seed_{s}/{k}"] = {"methods": r["methods"], "mode": "reloc", "seed": s, "variant": k,
+                                     "image_size": [seq.camera.width, seq.camera.height],
+                                     "anchors_per_frame": n_anchors}
+            m = r["methods"]["ride"]
+            print(f"seed {s} {k}: {n_anchors:.1f} anchors/frame, ride AbsRel {m['abs_rel']:.4f} "
+                  f"δ1 {m['delta1']:.4f} TGE {m['tge']:.4f}", flush=True)
+
+    score = {}
+    for k in variants:
+        mine = [r for r in runs.values() if r["variant"] == k]
+        score[k] = {"mean_abs_rel": float(np.mean([r["methods"]["ride"]["abs_rel"] for r in mine])),
+                    "mean_delta1": float(np.mean([r["methods"]["ride"]["delta1"] for r in mine])),
+                    "mean_anchors": float(np.mean([r["anchors_per_frame"] for r in mine])),
+                    "bars_met": sum(sum(bars(r, "ride", "reloc").values()) for r in mine),
+                    "bars_of": sum(len(bars(r, "ride", "reloc")) for r in mine)}
+    best = min(score, key=lambda k: score[k]["mean_abs_rel"])
+    for k, s in score.items():
+        print(f"{k}: mean ride AbsRel {s['mean_abs_rel']:.4f}, δ1 {s['mean_delta1']:.4f}, "
+              f"{s['mean_anchors']:.1f} anchors/frame, bars {s['bars_met']}/{s['bars_of']}")
+    print(f"chosen: {best}")
+    Path(a.json).write_text(json.dumps({"checkpoint": a.checkpoint, "val_seeds": val, "every": a.every,
+                                        "variants": {k: {"xfeat_top_k": c.xfeat_top_k, "resize_max_px": c.resize_max_px}
+                                                     for k, c in variants.items()},
+                                        "runs": runs, "score": score,
+                                        "chosen": best}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
