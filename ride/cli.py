@@ -224,14 +224,27 @@ def _cmd_bench_pipeline(a: argparse.Namespace) -> int:
     from ride.ply import read_ply
     from ride.sequence import Sequence
 
-    from ride.matching import DEFAULT_MATCHER
+    from ride.matching import DEFAULT_MATCHER, MatcherConfig
+    from ride.pipeline import PipelineConfig
 
     seq = Sequence(a.seq)
     frames = list(range(0, len(seq), a.every))[: a.frames]
-    res = bench_pipeline(seq, read_ply(a.map), prior=a.prior, matcher=a.matcher or DEFAULT_MATCHER, frames=frames,
-                         warmup=a.warmup, threads=a.threads)
-    res.update({"seq": a.seq, "map": a.map, "environment": environment()})
-    return _emit(format_pipeline_table(res), res, a.json)
+    gmap = read_ply(a.map)
+    budgets = a.xfeat_top_k or [None]
+    runs = {}
+    for k in budgets:  # one process, one after the other, same frames: the first is the baseline
+        config = PipelineConfig(matcher=MatcherConfig(xfeat_top_k=k))
+        res = bench_pipeline(seq, gmap, prior=a.prior, matcher=a.matcher or DEFAULT_MATCHER, frames=frames,
+                             warmup=a.warmup, threads=a.threads, config=config)
+        res.update({"seq": a.seq, "map": a.map, "environment": environment(), "xfeat_top_k": k})
+        runs[str(k)] = res
+    if len(runs) == 1:
+        return _emit(format_pipeline_table(res), res, a.json)
+    base = next(iter(runs.values()))["timings_ms"]["total"]["median"]
+    text = "\n\n".join(f"xfeat_top_k {k}:\n{format_pipeline_table(r)}\n"
+                        f"total median / baseline ({budgets[0]}): {r['timings_ms']['total']['median'] / base:.3f}"
+                        for k, r in runs.items())
+    return _emit(text, {"variants": runs, "baseline": str(budgets[0])}, a.json)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -295,6 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--every", type=int, default=1)
     bp.add_argument("--warmup", type=int, default=3)
     bp.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    bp.add_argument("--xfeat-top-k", type=int, nargs="+", default=None,
+                    help="XFeat keypoint budgets to run one after the other (the first is the baseline of the "
+                         "ratios); default: the matcher's own")
     bp.add_argument("--json")
     bp.set_defaults(fn=_cmd_bench_pipeline)
     # Listed for --help; main() hands "ride bench calibrator ..." to export.bench (torch) before parsing.

@@ -36,7 +36,7 @@ from ride.calibrator_runtime import CalibratorRuntime, CalibratorStateArrays
 from ride.errors import InvalidInputError
 from ride.flow import FlowConfig, FlowResult, compute_flow, detect_cut
 from ride.gaussians import GaussianMap
-from ride.matching import DEFAULT_MATCHER, make_matcher
+from ride.matching import DEFAULT_MATCHER, MatcherConfig, make_matcher
 from ride.prior import make_prior
 from ride.prior.base import FrameContext, PriorState
 from ride.reloc import LocalizerConfig, RelocStatus, relocalize
@@ -56,6 +56,7 @@ class PipelineConfig:
     # per frame with equal or better poses (docs/runtime.md); ride reloc eval keeps full-size renders
     localizer: LocalizerConfig = field(default_factory=lambda: LocalizerConfig(render_scale=SERVING_RENDER_SCALE))
     flow: FlowConfig = field(default_factory=FlowConfig)
+    matcher: MatcherConfig = field(default_factory=MatcherConfig)  # the runtime's matcher settings
     cut_resets_flow: bool = True   # a detected cut (ride.flow.detect_cut) counts as missing flow
     overlap: bool = True           # run prior and flow beside relocalization when the prior does not need
                                    # the refined pose (learned priors); same results, less latency
@@ -173,7 +174,7 @@ class Runtime:
         self.prior_spec = prior
         self.prior = make_prior(prior)
         self.matcher_name = matcher
-        self.matcher = make_matcher(matcher)
+        self.matcher = make_matcher(matcher, config.matcher)
         self.calibrator = CalibratorRuntime(calibrator_dir, providers=providers, intra_op_threads=threads)
         self.working_size = self.calibrator.working_size   # (W, H)
         # one worker: prior + flow of a frame overlap that frame's relocalization (numba, OpenCV and

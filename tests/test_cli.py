@@ -74,3 +74,25 @@ def test_depth_eval_json(tiny_seq, tmp_path):
         assert {"abs_rel", "delta1", "heldout", "tge", "coverage"} <= set(m)
         assert m["abs_rel"] < r["methods"]["unscaled_prior"]["abs_rel"]
         assert m["outage_coverage"] == 0.0   # per-frame baselines produce nothing without anchors
+
+
+def test_reloc_eval_and_bench_pipeline_take_the_xfeat_budget(tiny_seq, tmp_path, capsys):
+    """--xfeat-top-k reaches the matcher: ride reloc eval records it, ride bench pipeline runs one
+    budget after the other in one process with the first as the baseline of the ratio."""
+    path = tmp_path / "reloc.json"
+    assert main(["reloc", "eval", str(tiny_seq), "--map", str(tiny_seq / "map.ply"), "--matcher", "xfeat_mnn",
+                 "--every", "6", "--xfeat-top-k", "40", "--quiet", "--json", str(path)]) == 0
+    r = json.loads(path.read_text())
+    assert r["matcher_config"]["xfeat_top_k"] == 40 and r["matchers"]["xfeat_mnn"]["xfeat_top_k"] == 40
+    assert r["matchers"]["xfeat_mnn"]["anchors_per_frame"] <= 40
+
+    path = tmp_path / "bench.json"
+    assert main(["bench", "pipeline", str(tiny_seq), "--map", str(tiny_seq / "map.ply"), "--prior", "simulated",
+                 "--frames", "3", "--every", "3", "--warmup", "1", "--xfeat-top-k", "40", "2048",
+                 "--json", str(path)]) == 0
+    b = json.loads(path.read_text())
+    assert b["baseline"] == "40" and set(b["variants"]) == {"40", "2048"}
+    few, many = (b["variants"][k]["accuracy"]["anchors_mean"] for k in ("40", "2048"))
+    assert few <= 40 < many
+    assert all(v["timings_ms"]["total"]["median"] > 0 for v in b["variants"].values())
+    assert "total median / baseline (40)" in capsys.readouterr().out
