@@ -329,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     re_.add_argument("--resize-max-px", type=int, default=None,
                      help="matcher detection size (longer side, px); 0 = full resolution; default: the matcher config's")
     re_.add_argument("--xfeat-top-k", type=int, default=None,
-                     help="XFeat keypoints per image; default: the matcher's own (2048 MNN, 1024 LighterGlue)")
+                     help="XFeat keypoints per image; default: the matcher's own (4096 MNN, 1024 LighterGlue)")
     re_.add_argument("--pnp-method", default=PNP_DEFAULTS.method, help="sqpnp | epnp | iterative | usac_magsac | usac_accurate")
     re_.add_argument("--pnp-refine", default=PNP_DEFAULTS.refine, help="lm | vvs | none")
     re_.add_argument("--second-pass", action=argparse.BooleanOptionalAction, default=LOC_DEFAULTS.second_pass,
@@ -358,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--outage", type=int, nargs=2, metavar=("START", "LEN"), help="frames without anchors")
     ev.add_argument("--matcher", default="xfeat_mnn", help="reloc mode's matcher")
     ev.add_argument("--xfeat-top-k", type=int, default=None,
-                    help="reloc mode: XFeat keypoints per image; default: the matcher's own (2048 MNN, 1024 LighterGlue)")
+                    help="reloc mode: XFeat keypoints per image; default: the matcher's own (4096 MNN, 1024 LighterGlue)")
     ev.add_argument("--checkpoint", help="a trained calibrator (models/train.py); adds methods ride, ride_no_state")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--quiet", action="store_true")

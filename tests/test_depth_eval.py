@@ -193,6 +193,6 @@ def test_reloc_mode_passes_the_matcher_config(tmp_path):
     runs = {k: evaluate_depth(seq, prior_spec="simulated", anchors="reloc", methods=BASELINES[:1], gmap=gmap,
                               matcher_config=None if k is None else MatcherConfig(xfeat_top_k=k))
             for k in (None, 40)}
-    assert runs[None]["config"]["xfeat_top_k"] == 2048 and runs[40]["config"]["xfeat_top_k"] == 40
+    assert runs[None]["config"]["xfeat_top_k"] == 4096 and runs[40]["config"]["xfeat_top_k"] == 40
     few, many = ([f["n_anchors"] for f in runs[k]["frames"]] for k in (40, None))
     assert all(a <= 40 for a in few) and all(a > b for a, b in zip(many, few))

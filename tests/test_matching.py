@@ -259,12 +259,12 @@ class TestICL:
 
 class TestXFeat:
     def test_top_k_defaults_per_matcher_and_config_overrides(self, matchers, photo):
-        """MNN keeps 2048 keypoints by default (docs/reloc.md: about twice the PnP inliers of 1024
+        """MNN keeps 4096 keypoints by default (docs/reloc.md: about twice the PnP inliers of 1024
         at nearly the same cost), LighterGlue 1024 (its attention grows with top_k²); an explicit
         xfeat_top_k wins for every XFeat matcher."""
         from ride.matching.xfeat import XFEAT_LIGHTERGLUE_TOP_K, XFEAT_MNN_TOP_K
 
-        assert (XFEAT_MNN_TOP_K, XFEAT_LIGHTERGLUE_TOP_K) == (2048, 1024)
+        assert (XFEAT_MNN_TOP_K, XFEAT_LIGHTERGLUE_TOP_K) == (4096, 1024)
         assert matchers["xfeat_mnn"].top_k == matchers["xfeat_mnn_torch"].top_k == XFEAT_MNN_TOP_K
         assert matchers["xfeat_lighterglue"].top_k == XFEAT_LIGHTERGLUE_TOP_K
         small = make_matcher("xfeat_mnn", MatcherConfig(xfeat_top_k=100))

@@ -151,7 +151,8 @@ class TestMatcherParity:
         with torch.inference_mode():
             kt, uv_t, dt = torch_matcher._detect(small, None, (H, W))
         ko, uv_o, do = ort_matcher._detect(small, None, (H, W))
-        assert len(ko) == len(kt) == ort_matcher.top_k == torch_matcher.top_k
+        # at most top_k (4096 by default: more than an ICL frame has peaks above the threshold at 480 px)
+        assert ort_matcher.top_k == torch_matcher.top_k and 1000 < len(ko) == len(kt) <= ort_matcher.top_k
         ref = {tuple(p): k for k, p in enumerate(kt.numpy().astype(int).tolist())}
         ours = {tuple(p): k for k, p in enumerate(ko.astype(int).tolist())}
         assert len(ref.keys() ^ ours.keys()) <= 2 * MAX_KEYPOINT_MISMATCH

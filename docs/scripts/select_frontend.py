@@ -19,7 +19,10 @@ The rule, fixed before any candidate was scored: the lowest mean RIDE AbsRel ove
 validation worlds wins (the keypoint budget only changes the anchors, so accuracy is what it is
 for); the issue's relative bars per world (select_checkpoint.bars) and δ1 are reported beside
 it. Front-end cost is not scored here: docs/reloc.md measures it (2048 and 4096 are within 10 %
-of 1024 for the MNN matcher).
+of 1024 for the MNN matcher). Eligible for the default are the variants within that 10 %; a
+full-resolution variant (``:0``, +31 % front-end time on ICL) is measured for the record only.
+That last sentence was made explicit after the first 640×480 world had been scored for every
+variant (docs/reloc.md says so); the 10 % cost line itself was written before.
 """
 
 import argparse
@@ -48,6 +51,7 @@ def main(argv=None) -> int:
     p.add_argument("--variant", action="append", required=True, metavar="NAME=TOP_K[:RESIZE_MAX_PX]")
     p.add_argument("--checkpoint", default="models/checkpoints/ride_calibrator.pt")
     p.add_argument("--every", type=int, default=2)
+    p.add_argument("--record-only", default="", help="comma list of variants measured but not eligible")
     p.add_argument("--json", required=True)
     a = p.parse_args(argv)
     torch.set_num_threads(2)
@@ -87,15 +91,16 @@ def main(argv=None) -> int:
                     "mean_anchors": float(np.mean([r["anchors_per_frame"] for r in mine])),
                     "bars_met": sum(sum(bars(r, "ride", "reloc").values()) for r in mine),
                     "bars_of": sum(len(bars(r, "ride", "reloc")) for r in mine)}
-    best = min(score, key=lambda k: score[k]["mean_abs_rel"])
+    record_only = set(filter(None, a.record_only.split(",")))
+    best = min((k for k in score if k not in record_only), key=lambda k: score[k]["mean_abs_rel"])
     for k, s in score.items():
-        print(f"{k}: mean ride AbsRel {s['mean_abs_rel']:.4f}, δ1 {s['mean_delta1']:.4f}, "
+        print(f"{k}{' (record only)' if k in record_only else ''}: mean ride AbsRel {s['mean_abs_rel']:.4f}, δ1 {s['mean_delta1']:.4f}, "
               f"{s['mean_anchors']:.1f} anchors/frame, bars {s['bars_met']}/{s['bars_of']}")
     print(f"chosen: {best}")
     Path(a.json).write_text(json.dumps({"checkpoint": a.checkpoint, "val_seeds": val, "every": a.every,
                                         "variants": {k: {"xfeat_top_k": c.xfeat_top_k, "resize_max_px": c.resize_max_px}
                                                      for k, c in variants.items()},
-                                        "runs": runs, "score": score,
+                                        "record_only": sorted(record_only), "runs": runs, "score": score,
                                         "chosen": best}, indent=1))
     return 0
 

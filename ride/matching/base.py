@@ -69,7 +69,7 @@ class MatcherConfig:
     orb_ratio: float = 0.8                 # Lowe ratio on Hamming distances
     mutual_check: bool = True              # SIFT / ORB: keep only mutual nearest neighbours
     xfeat_top_k: int | None = None         # XFeat keypoints per image; None = the matcher's own default:
-                                           # 2048 for MNN (cost ~ flat in top_k, twice the anchors of 1024),
+                                           # 4096 for MNN (cost ~ flat in top_k; chosen on validation worlds),
                                            # 1024 for LighterGlue (cost ∝ top_k²: 300 ms at 2048). docs/reloc.md
     xfeat_detection_threshold: float = 0.05  # XFeat keypoint heatmap threshold (its default)
     xfeat_min_cossim: float = 0.82         # XFeat MNN: minimum descriptor cosine similarity (its default)

@@ -29,9 +29,11 @@ from ride.matching.base import (Matches, MatcherConfig, detection_size, finish, 
 log = logging.getLogger(__name__)
 
 XFEAT_BLOCK_PX = 32  # XFeat's backbone needs sides that are multiples of 32 (it resizes otherwise)
-# Keypoints per image when MatcherConfig.xfeat_top_k is None. MNN costs about the same at 2048 as at
-# 1024 and keeps about twice the PnP inliers (anchors); LighterGlue's attention grows with top_k².
-XFEAT_MNN_TOP_K = 2048
+# Keypoints per image when MatcherConfig.xfeat_top_k is None. MNN costs about the same at 4096 as at
+# 1024 (+6-9 % front end on ICL) and keeps about twice the PnP inliers (anchors), which the depth
+# calibrator turns into accuracy (docs/reloc.md, chosen on validation worlds by
+# docs/scripts/select_frontend.py); LighterGlue's attention grows with top_k².
+XFEAT_MNN_TOP_K = 4096
 XFEAT_LIGHTERGLUE_TOP_K = 1024
 NMS_KERNEL = np.ones((5, 5), np.uint8)  # XFeat's NMS window (kernel_size=5)
 
