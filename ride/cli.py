@@ -106,6 +106,19 @@ def _cmd_bench_render(a: argparse.Namespace) -> int:
     return _emit(format_render_table(res), res, a.json)
 
 
+def _matcher_config(a: argparse.Namespace):
+    """The MatcherConfig of --xfeat-top-k / --resize-max-px (0 = full resolution), or None when
+    neither is given (the matcher's defaults)."""
+    from ride.matching import MatcherConfig
+
+    overrides: dict = {}
+    if a.resize_max_px is not None:
+        overrides["resize_max_px"] = a.resize_max_px or None
+    if a.xfeat_top_k is not None:
+        overrides["xfeat_top_k"] = a.xfeat_top_k
+    return MatcherConfig(**overrides) if overrides else None
+
+
 def _cmd_reloc_eval(a: argparse.Namespace) -> int:
     from dataclasses import asdict
 
@@ -126,12 +139,7 @@ def _cmd_reloc_eval(a: argparse.Namespace) -> int:
     config = LocalizerConfig(pnp=PnPConfig(method=a.pnp_method, refine=a.pnp_refine),
                              second_pass=a.second_pass)
     result["config"] = asdict(config)
-    overrides: dict = {}
-    if a.resize_max_px is not None:
-        overrides["resize_max_px"] = a.resize_max_px or None
-    if a.xfeat_top_k is not None:
-        overrides["xfeat_top_k"] = a.xfeat_top_k
-    mcfg = MatcherConfig(**overrides) if overrides else None
+    mcfg = _matcher_config(a)
     result["matcher_config"] = asdict(mcfg or MatcherConfig())
     for name in names:
         matcher = make_matcher(name, mcfg)
@@ -167,7 +175,6 @@ def _cmd_reloc_compare(a: argparse.Namespace) -> int:
 
 def _cmd_eval(a: argparse.Namespace) -> int:
     from ride.depth_eval import evaluate_depth, format_table
-    from ride.matching import MatcherConfig
     from ride.ply import read_ply
     from ride.sequence import Sequence
 
@@ -181,7 +188,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
                             gmap=read_ply(a.map) if a.map else None,
                             frames=list(range(0, len(seq), a.every)), seed=a.seed,
                             outage=tuple(a.outage) if a.outage else None, matcher=a.matcher,
-                            matcher_config=MatcherConfig(xfeat_top_k=a.xfeat_top_k) if a.xfeat_top_k else None,
+                            matcher_config=_matcher_config(a),
                             progress=not a.quiet)
     return _emit(format_table(result), result, a.json)
 
@@ -359,6 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--matcher", default="xfeat_mnn", help="reloc mode's matcher")
     ev.add_argument("--xfeat-top-k", type=int, default=None,
                     help="reloc mode: XFeat keypoints per image; default: the matcher's own (4096 MNN, 1024 LighterGlue)")
+    ev.add_argument("--resize-max-px", type=int, default=None,
+                    help="reloc mode: matcher detection size (longer side, px); 0 = full resolution; default: 480")
     ev.add_argument("--checkpoint", help="a trained calibrator (models/train.py); adds methods ride, ride_no_state")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--quiet", action="store_true")

@@ -86,6 +86,14 @@ def test_reloc_eval_and_bench_pipeline_take_the_xfeat_budget(tiny_seq, tmp_path,
     assert r["matcher_config"]["xfeat_top_k"] == 40 and r["matchers"]["xfeat_mnn"]["xfeat_top_k"] == 40
     assert r["matchers"]["xfeat_mnn"]["anchors_per_frame"] <= 40
 
+    path = tmp_path / "eval.json"
+    assert main(["eval", str(tiny_seq), "--map", str(tiny_seq / "map.ply"), "--prior", "simulated:1",
+                 "--anchors", "reloc", "--every", "6", "--methods", "robust_scale", "--xfeat-top-k", "40",
+                 "--resize-max-px", "0", "--quiet", "--json", str(path)]) == 0
+    e = json.loads(path.read_text())
+    assert e["config"]["xfeat_top_k"] == 40 and e["config"]["matcher_resize_max_px"] is None
+    assert all(f["n_anchors"] <= 40 for f in e["frames"])
+
     path = tmp_path / "bench.json"
     assert main(["bench", "pipeline", str(tiny_seq), "--map", str(tiny_seq / "map.ply"), "--prior", "simulated",
                  "--frames", "3", "--every", "3", "--warmup", "1", "--xfeat-top-k", "40", "2048",
