@@ -46,6 +46,9 @@ class CalibratorConfig:
     hidden_channels: int = HIDDEN_CHANNELS      # ConvGRU state H_t at stride 8
     min_anchors: int = MIN_SCALE_ANCHORS        # Eq. 7 validity
     mad_eps: float = MAD_EPS                    # Eq. 5, nepers
+    # densified prompts (models/spatial.py::densify): None = local-constant kernel regression (the
+    # checkpoints before 2026-12-18), λ > 0 = local-linear in log P with ridge λ on the slope
+    dense_slope_ridge: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("stem_channels", "reliability_hidden", "neighbours", "memory_hidden", "hidden_channels",
@@ -59,6 +62,9 @@ class CalibratorConfig:
                 raise ConfigError(f"calibrator.{name} must be {n} ints >= 1, got {v!r}")
         if not self.mad_eps > 0:
             raise ConfigError(f"calibrator.mad_eps must be > 0, got {self.mad_eps}")
+        r = self.dense_slope_ridge
+        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not r > 0):
+            raise ConfigError(f"calibrator.dense_slope_ridge must be None or a number > 0, got {r!r}")
 
 
 @dataclass(slots=True)
@@ -166,7 +172,8 @@ class RideCalibrator(nn.Module):
                           alpha_obs, obs_valid, support, mean_lp.view(B))                  # Eq. 8–9
 
         prompts = anchor_prompts(x.uv, res.r, res.valid, cw.weights, eta, upd.alpha_global, x.floor_mask,
-                                 tuple(f1.shape[-2:]), p_anchor=res.p, log_prior=log_p)
+                                 tuple(f1.shape[-2:]), p_anchor=res.p, log_prior=log_p,
+                                 slope_ridge=c.dense_slope_ridge)
         q_sp, delta_sp = self.spatial(prompts, log_prior, (f1, f2, f3))                   # Eq. 10
         hw8 = tuple(f2.shape[-2:])
         base = log_p + upd.alpha_global.view(B, 1, 1, 1) + delta_sp                       # before δ_tmp

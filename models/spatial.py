@@ -12,7 +12,9 @@ convention of ARCHITECTURE.md §3), and the five channels are
     5–8  densified residual (Σ_i k_i w_i (r_i − α) / (Σ_i k_i w_i + τ)) and its support
          1 − exp(−Σ_i k_i w_i) at two spatial scales, with a joint-bilateral kernel
          k_i(x) = exp(−|x − u_i|² / 2σ_s² − (log P(x) − log p_i)² / 2σ_p²)
-         (σ_s = 0.04 and 0.10 of the image width, σ_p = 0.1 neper)
+         (σ_s = 0.04 and 0.10 of the image width, σ_p = 0.1 neper); with
+         ``CalibratorConfig.dense_slope_ridge`` = λ the value is local-linear in log P instead
+         (``densify``), which extrapolates a residual that grows with depth
 
 Channels 5–8 are this project's addition to the paper's prompt maps: a tiny decoder cannot
 normalise sparse sums over the 20–40 px between anchors, and on icl_livingroom1 with FastDepth
@@ -38,6 +40,7 @@ N_SPARSE_PROMPTS = 5
 DENSE_SIGMAS = (0.04, 0.10)   # σ_s of the densified residual, share of the image width
 DENSE_SIGMA_LOG_PRIOR = 0.1   # σ_p, nepers of log P
 DENSE_TAU = 0.05              # Σ k w below this fades the densified residual to 0
+DENSE_SLOPE_RIDGE = 0.01      # λ of the local-linear fit (CalibratorConfig.dense_slope_ridge), neper²
 N_DENSE_PROMPTS = 2 * len(DENSE_SIGMAS)
 N_PROMPTS = N_SPARSE_PROMPTS + N_DENSE_PROMPTS
 SPATIAL_BOUND = 0.3   # Eq. 10
@@ -72,9 +75,51 @@ def densify(uv: Tensor,             # [B, M, 2] px in the H×W frame
             log_p_anchor: Tensor,   # [B, M] log P at the anchors (finite where weights > 0)
             log_p_cells: Tensor,    # [B, 1, h, w] log P area-averaged to the output grid
             image_hw: tuple[int, int],
+            slope_ridge: float | None = None,
             ) -> Tensor:
     """Joint-bilateral kernel regression of the anchor values onto the h×w grid (channels 5–8 of
-    the module docstring): [B, 2·len(DENSE_SIGMAS), h, w] as (value, support) per scale."""
+    the module docstring): [B, 2·len(DENSE_SIGMAS), h, w] as (value, support) per scale.
+
+    ``slope_ridge`` None: local-constant, value = Σ k v / (Σ k + τ). A float λ: local-linear in
+    log P. With d_i = log p_i − log P(x) and the kernel-weighted moments S0 = Σk, d̄ = Σk d / S0,
+    v̄ = Σk v / S0, the slope is the ridge estimate b = Σk (d − d̄)(v − v̄) / (Σk (d − d̄)² + λ)
+    and the value at x (d = 0) is  Σk v / (S0 + τ) − b d̄: local-constant's value (with its
+    fade-out) plus the slope's extrapolation from the anchors' mean log P to the cell's. It
+    follows a prior whose depth range is compressed or stretched (a residual linear in log
+    depth), which local-constant can only flatten; b → 0 where the anchors' log P has no spread
+    or there are none."""
+    (H, W), (h, w) = image_hw, out_hw
+    B, M, K = values.shape
+    live = live & torch.isfinite(uv).all(-1)
+    uvf = torch.where(torch.isfinite(uv), uv, 0.0)
+    cx = torch.floor((uvf[..., 0] + 0.5) * (w / W)).long().clamp(0, w - 1)
+    cy = torch.floor((uvf[..., 1] + 0.5) * (h / H)).long().clamp(0, h - 1)
+    idx = (cy * w + cx).unsqueeze(1)                                         # [B, 1, M]
+    lv = live.to(values.dtype).unsqueeze(1)                                  # [B, 1, M]
+    vals = values.transpose(1, 2) * lv                                       # [B, K, M]
+    sums = vals.new_zeros(B, K, h * w).scatter_add(2, idx.expand(B, K, M), vals)
+    counts = lv.new_zeros(B, 1, h * w).scatter_add(2, idx, lv)
+    return sums.view(B, K, h, w), counts.view(B, 1, h, w)
+
+
+def densify(uv: Tensor,             # [B, M, 2] px in the H×W frame
+            values: Tensor,         # [B, M] per-anchor values (finite where weights > 0)
+            weights: Tensor,        # [B, M] ≥ 0, 0 = not drawn
+            log_p_anchor: Tensor,   # [B, M] log P at the anchors (finite where weights > 0)
+            log_p_cells: Tensor,    # [B, 1, h, w] log P area-averaged to the output grid
+            image_hw: tuple[int, int],
+            slope_ridge: float | None = None,
+            ) -> Tensor:
+    """Joint-bilateral kernel regression of the anchor values onto the h×w grid (channels 5–8 of
+    the module docstring): [B, 2·len(DENSE_SIGMAS), h, w] as (value, support) per scale.
+
+    ``slope_ridge`` None: local-constant, value = Σ k v / (Σ k + τ). A float λ: local-linear in
+    log P, value = a of the weighted fit v_i ≈ a + b (log p_i − log P(x)) with the ridge λ b²
+    and τ a² (the same fade-out as local-constant), in closed form from the moments
+    S0 = Σk + τ, S1 = Σk d, S2 = Σk d² + λ, T0 = Σk v, T1 = Σk d v:
+    a = (S2 T0 − S1 T1) / (S0 S2 − S1²). The determinant is ≥ λ S0 > 0 (Cauchy–Schwarz), so it
+    is defined everywhere; it extrapolates a prior whose depth range is compressed or stretched
+    (a residual that is linear in log depth), which local-constant can only flatten."""
     (H, W), (h, w) = image_hw, log_p_cells.shape[-2:]
     B = uv.shape[0]
     live = weights > 0
@@ -86,15 +131,23 @@ def densify(uv: Tensor,             # [B, M, 2] px in the H×W frame
     cy = (torch.arange(h, dtype=dt, device=uv.device) + 0.5) * (H / h) - 0.5
     dx2 = (cx.view(1, 1, w, 1) - uvf[:, None, None, :, 0]) ** 2                 # [B, 1, w, M]
     dy2 = (cy.view(1, h, 1, 1) - uvf[:, None, None, :, 1]) ** 2                 # [B, h, 1, M]
-    dl2 = (log_p_cells.view(B, h, w, 1) - lpa[:, None, None, :]) ** 2           # [B, h, w, M]
-    bilateral = -dl2 / (2 * DENSE_SIGMA_LOG_PRIOR ** 2)
+    dl = lpa[:, None, None, :] - log_p_cells.view(B, h, w, 1)                   # [B, h, w, M]
+    bilateral = -dl * dl / (2 * DENSE_SIGMA_LOG_PRIOR ** 2)
     wt = torch.where(live, weights, 0.0)[:, None, None, :]
     out = []
     for frac in DENSE_SIGMAS:
         sigma = frac * W
         k = torch.exp(bilateral - (dx2 + dy2) / (2 * sigma * sigma)) * wt      # [B, h, w, M]
         k_sum = k.sum(-1)
-        out += [(k * vals[:, None, None, :]).sum(-1) / (k_sum + DENSE_TAU), 1.0 - torch.exp(-k_sum)]
+        t0 = (k * vals[:, None, None, :]).sum(-1)
+        value = t0 / (k_sum + DENSE_TAU)
+        if slope_ridge is not None:
+            kd = k * dl
+            d_mean = kd.sum(-1) / k_sum.clamp_min(1e-12)
+            var = (kd * dl).sum(-1) - d_mean * d_mean * k_sum
+            cov = (kd * vals[:, None, None, :]).sum(-1) - d_mean * t0
+            value = value - cov / (var.clamp_min(0.0) + slope_ridge) * d_mean
+        out += [value, 1.0 - torch.exp(-k_sum)]
     return torch.stack(out, 1)
 
 
@@ -109,6 +162,7 @@ def anchor_prompts(uv: Tensor,            # [B, M, 2] px
                    *,
                    p_anchor: Tensor | None = None,   # [B, M] prior at the anchors (dense prompts)
                    log_prior: Tensor | None = None,  # [B, 1, H, W] log P (dense prompts)
+                   slope_ridge: float | None = None,  # densify's local-linear ridge (None = local-constant)
                    ) -> Tensor:
     """The prompt maps of the module docstring, [B, N_PROMPTS, h, w] (channels 5–8 need
     ``p_anchor`` and ``log_prior``; without them only the five sparse maps are returned)."""
@@ -124,7 +178,8 @@ def anchor_prompts(uv: Tensor,            # [B, M, 2] px
     if p_anchor is not None and log_prior is not None:
         w_dense = torch.where(valid, weights, 0.0)
         lpa = torch.log(torch.where(valid, p_anchor, 1.0))
-        maps.append(densify(uv, resid, w_dense, lpa, F.adaptive_avg_pool2d(log_prior, (h, w)), (H, W)))
+        maps.append(densify(uv, resid, w_dense, lpa, F.adaptive_avg_pool2d(log_prior, (h, w)), (H, W),
+                             slope_ridge))
     return torch.cat(maps, 1)
 
 

@@ -119,10 +119,18 @@ def _tuples(x):
     return tuple(_tuples(v) for v in x) if isinstance(x, (list, tuple)) else x
 
 
+# Keys added to CalibratorConfig after checkpoints had been written without them, each with the
+# value that reproduces how those checkpoints compute (a checkpoint written since carries the key).
+CALIBRATOR_KEYS_ADDED = {"dense_slope_ridge": None}   # 2026-12-18: local-linear densified prompts
+
+
 def _rebuild(cls, d: dict, what: str):
-    """A frozen dataclass from its asdict form; unknown or missing keys are errors."""
+    """A frozen dataclass from its asdict form; unknown or missing keys are errors (except the
+    ``CALIBRATOR_KEYS_ADDED`` of a calibrator config, filled with their old behaviour)."""
     if not isinstance(d, dict):
         raise ConfigError(f"{what}: expected a mapping, got {type(d).__name__}")
+    if cls is CalibratorConfig:
+        d = {**{k: v for k, v in CALIBRATOR_KEYS_ADDED.items() if k not in d}, **d}
     names = {f.name for f in fields(cls)}
     if set(d) != names:
         raise ConfigError(f"{what}: unknown keys {sorted(set(d) - names)}, missing keys {sorted(names - set(d))}")
@@ -186,7 +194,8 @@ def load_checkpoint(path: str | Path, *, return_dict: bool = False):
     Raises ConfigError with the reason. Returns the model in eval mode (and the dict if asked)."""
     ck = read_checkpoint(path)
     cfg = _rebuild(CalibratorConfig, ck["config"], f"checkpoint {path}: config")
-    if _jsonable(asdict(cfg)) != _jsonable(ck["config"]):
+    stored = {**{k: v for k, v in CALIBRATOR_KEYS_ADDED.items() if k not in ck["config"]}, **ck["config"]}
+    if _jsonable(asdict(cfg)) != _jsonable(stored):
         raise ConfigError(f"checkpoint {path}: config does not round-trip")
     model = RideCalibrator(cfg)
     try:
@@ -197,15 +206,30 @@ def load_checkpoint(path: str | Path, *, return_dict: bool = False):
     return (model, ck) if return_dict else model
 
 
-def load_init(path: str | Path, stage: int, *, fresh: bool = False) -> RideCalibrator:
+# Config fields a stage may change when it starts from a checkpoint (no parameter shape depends on
+# them), with the first stage whose modules they change: a frozen module keeps its training's value.
+INIT_OVERRIDABLE = {"dense_slope_ridge": 2}   # densified prompts feed the spatial decoder (Stage 2)
+
+
+def load_init(path: str | Path, stage: int, *, fresh: bool = False,
+              config_override: dict | None = None) -> RideCalibrator:
     """The start of ``stage`` from an earlier stage's checkpoint: the modules of earlier stages
     (frozen from here on) must load exactly; the modules this or a later stage trains are loaded
     where a tensor's shape matches and keep their fresh initialisation otherwise (logged), so a
     changed temporal module can be trained from an existing Stage-2 checkpoint. With ``fresh``
     they all keep their initialisation, so a finished (Stage-3) checkpoint can start Stage 3 over
-    (a w9 sweep from the shipped calibrator's frozen modules)."""
+    (a w9 sweep from the shipped calibrator's frozen modules). ``config_override`` changes
+    ``INIT_OVERRIDABLE`` fields of the checkpoint's config, only for a stage that trains the
+    modules they affect."""
     ck = read_checkpoint(path)
     cfg = _rebuild(CalibratorConfig, ck["config"], f"checkpoint {path}: config")
+    for k, v in (config_override or {}).items():
+        if k not in INIT_OVERRIDABLE:
+            raise ConfigError(f"load_init: {k!r} cannot be overridden (only {sorted(INIT_OVERRIDABLE)})")
+        if getattr(cfg, k) != v and stage > INIT_OVERRIDABLE[k]:
+            raise ConfigError(f"load_init: stage {stage} keeps the stage-{INIT_OVERRIDABLE[k]} modules of {path} "
+                              f"frozen, which were trained with {k}={getattr(cfg, k)!r}; cannot change it to {v!r}")
+        cfg = replace(cfg, **{k: v})
     model = RideCalibrator(cfg)
     later = {m for st, mods in STAGE_MODULES.items() if st >= stage for m in mods}
     own = model.state_dict()
@@ -586,10 +610,12 @@ def train_stage(stage: int, model: RideCalibrator, config: TrainConfig, out_dir:
 
 
 def train(stage: int | str, config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
-          init_checkpoint: str | Path | None = None, fresh: bool = False) -> dict:
+          init_checkpoint: str | Path | None = None, fresh: bool = False,
+          config_override: dict | None = None) -> dict:
     """Run stage 1, 2, 3 or "all" (1 → 2 → 3). A later stage starts from ``init_checkpoint``,
     else from ``out_dir/stage{n−1}.pt`` when present (else from scratch, with a warning);
-    ``fresh`` starts its own modules from their initialisation (``load_init``).
+    ``fresh`` starts its own modules from their initialisation and ``config_override`` changes
+    the checkpoint's ``INIT_OVERRIDABLE`` fields (``load_init``).
     With ``resume`` an interrupted stage continues from ``out_dir/resume.pt`` (weights,
     optimizer, epoch, step, TBPTT state) and finished stages of "all" are skipped.
     Returns {"stages": {n: {...}}, "log": path, "checkpoint": last checkpoint}."""
@@ -611,7 +637,8 @@ def train(stage: int | str, config: TrainConfig, out_dir: str | Path, *, resume:
         if model is None:
             prev = Path(init_checkpoint) if init_checkpoint else out_dir / f"stage{s - 1}.pt"
             if s > 1 and prev.is_file():
-                model = load_init(prev, s, fresh=fresh)
+                model = load_init(prev, s, fresh=fresh,
+                                  config_override=config_override if init_checkpoint else None)
             else:
                 if s > 1:
                     log.warning("stage %d starts without a stage-%d checkpoint (%s)", s, s - 1, prev)
@@ -664,6 +691,9 @@ def main_train(argv: list[str] | None = None) -> int:
     p.add_argument("--prior-weights", type=float, nargs=3, default=None, metavar=("SIM", "MAP", "ONNX"),
                    help="prior mixture per clip: simulated, map, onnx (relative weights)")
     p.add_argument("--onnx-prior", default=None, help="ONNX prior model for the onnx share (e.g. FastDepth)")
+    p.add_argument("--dense-slope-ridge", default=None, metavar="LAMBDA|none",
+                   help="densified prompts: local-linear with this ridge, or 'none' (local-constant); with "
+                        "--init it overrides the checkpoint's value for a stage that trains the spatial decoder")
     p.add_argument("--tgm-corr", default=None, choices=list(TGM_CORRESPONDENCES),
                    help="L_TGM correspondences: the input flow (default) or the reference depth + poses")
     a = p.parse_args(argv)
@@ -678,6 +708,15 @@ def main_train(argv: list[str] | None = None) -> int:
         kw["tgm_correspondences"] = a.tgm_corr
     if a.prior_weights is not None:
         kw["priors"] = PriorMixConfig(weights=tuple(a.prior_weights), onnx_path=a.onnx_prior)
+    override = None
+    if a.dense_slope_ridge is not None:
+        try:
+            ridge = None if a.dense_slope_ridge == "none" else float(a.dense_slope_ridge)
+        except ValueError:
+            raise ConfigError(f"ride train --dense-slope-ridge: expected a number or 'none', "
+                              f"got {a.dense_slope_ridge!r}") from None
+        kw["model"] = CalibratorConfig(dense_slope_ridge=ridge)
+        override = {"dense_slope_ridge": ridge}
     cfg = TrainConfig(**kw)
     if a.sweep_w9:
         r = sweep_w9(cfg, a.sweep_w9, Path(a.out) / "w9_sweep", stage2_checkpoint=a.init or Path(a.out) / "stage2.pt",
@@ -687,7 +726,7 @@ def main_train(argv: list[str] | None = None) -> int:
     stage = "all" if a.stage == "all" else int(a.stage)
     if a.fresh and not a.init:
         raise ConfigError("ride train --fresh needs --init (the checkpoint whose frozen modules to keep)")
-    r = train(stage, cfg, a.out, resume=a.resume, init_checkpoint=a.init, fresh=a.fresh)
+    r = train(stage, cfg, a.out, resume=a.resume, init_checkpoint=a.init, fresh=a.fresh, config_override=override)
     log.info("done: %s", r.get("checkpoint"))
     return 0
 

@@ -382,6 +382,35 @@ class TestRasterise:
             assert float(v[10, 2]) == pytest.approx(across * 0.2 / (across + DENSE_TAU), rel=1e-9)
             assert float(v[10, 2]) < 1e-3                                        # the step blocks it
 
+    def test_dense_prompts_local_linear(self):
+        # anchors whose residual is exactly linear in log p (a prior with a compressed depth range):
+        # local-linear recovers it at a cell whose log P lies outside the anchors' range, where
+        # local-constant can only return a weighted mean of the anchors' values
+        H, W, h, w = 640, 640, 160, 160
+        g = torch.arange(4, dtype=torch.float64) * 40 + 261.5
+        uv = torch.stack(torch.meshgrid(g, g, indexing="xy"), -1).reshape(1, 16, 2)
+        lpa = torch.linspace(0.0, 0.15, 16, dtype=torch.float64).view(1, 16)
+        val = 0.05 + 0.4 * lpa                                     # residual = 0.05 + 0.4 log p
+        wt = torch.full((1, 16), 5.0, dtype=torch.float64)
+        lp_cells = torch.full((1, 1, h, w), 0.2, dtype=torch.float64)
+        ridge = 1e-6
+        lin = densify(uv, val, wt, lpa, lp_cells, (H, W), slope_ridge=ridge)
+        const = densify(uv, val, wt, lpa, lp_cells, (H, W))
+        truth = 0.05 + 0.4 * 0.2
+        assert torch.equal(lin[:, 1::2], const[:, 1::2])           # support does not depend on the fit
+        for k in range(len(DENSE_SIGMAS)):
+            v_lin, v_const = lin[0, 2 * k, 80, 80], const[0, 2 * k, 80, 80]   # cell centre 321.5 px
+            assert float(v_lin) == pytest.approx(truth, abs=0.01)   # τ's shrink of a is the only bias
+            assert float(v_const) < float(val.max()) < truth - 0.01
+        # where every anchor has the cell's log P (d = 0) the slope terms vanish: local-linear is
+        # local-constant exactly
+        flat = torch.zeros(1, 1, h, w, dtype=torch.float64)
+        zero = torch.zeros_like(lpa)
+        one = densify(uv, val, wt, zero, flat, (H, W), slope_ridge=0.01)
+        ref = densify(uv, val, wt, zero, flat, (H, W))
+        assert torch.allclose(one, ref, rtol=1e-12, atol=0)
+        assert torch.isfinite(one).all()
+
     def test_dense_prompts_ignore_padding_garbage(self):
         floor = torch.zeros(1, 1, 32, 32, dtype=torch.bool)
         lp = torch.randn(1, 1, 32, 32)

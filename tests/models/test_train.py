@@ -12,7 +12,7 @@ from models.losses import (exclusion_mask, focal_bce, loss_tgm, masked_mean, ora
                            smooth_l1)
 from models.train import (STAGE_MODULES, TrainConfig, epoch_batches, load_checkpoint, load_init, main_train,
                           make_checkpoint, make_dataset, read_checkpoint, save_checkpoint, sequence_roots,
-                          set_trainable, stage1_loss, stage2_loss, stage3_chunk, train)
+                          set_trainable, stage1_loss, stage2_loss, stage3_chunk, train, train_config_from_dict)
 from ride.errors import ConfigError
 
 torch.set_num_threads(2)
@@ -213,6 +213,41 @@ def test_checkpoint_roundtrip_and_strictness(cfg, tmp_path, roots):
     torch.save({**ck, "config_hash": "0" * 64}, tmp_path / "hash.pt")
     with pytest.raises(ConfigError, match="config_hash"):
         load_checkpoint(tmp_path / "hash.pt")
+
+
+def test_checkpoint_without_later_config_keys_loads_with_their_old_behaviour(cfg, tmp_path):
+    # checkpoints written before CalibratorConfig.dense_slope_ridge existed (the shipped one among
+    # them) load with the local-constant densify they were trained with; a new one keeps its value
+    from dataclasses import replace as dc_replace
+    from models.calibrator import CalibratorConfig
+    from models.train import config_hash
+    torch.manual_seed(3)
+    ck = make_checkpoint(RideCalibrator(CalibratorConfig(dense_slope_ridge=0.01)), cfg, 3, {})
+    assert load_checkpoint(save_checkpoint(ck, tmp_path / "new.pt")).config.dense_slope_ridge == 0.01
+    old_cfg = {k: v for k, v in ck["config"].items() if k != "dense_slope_ridge"}
+    old_t = dict(ck["train_config"], model={k: v for k, v in ck["train_config"]["model"].items()
+                                           if k != "dense_slope_ridge"})
+    old = {**ck, "config": old_cfg, "train_config": old_t, "config_hash": config_hash(old_cfg, old_t)}
+    m = load_checkpoint(save_checkpoint(old, tmp_path / "old.pt"))
+    assert m.config == dc_replace(CalibratorConfig(), dense_slope_ridge=None)
+    assert train_config_from_dict(old_t).model.dense_slope_ridge is None
+    with pytest.raises(ConfigError, match="dense_slope_ridge"):
+        CalibratorConfig(dense_slope_ridge=0.0)
+
+
+def test_load_init_config_override_only_where_the_stage_trains_it(cfg, tmp_path):
+    torch.manual_seed(4)
+    model = RideCalibrator()
+    path = save_checkpoint(make_checkpoint(model, cfg, 3, {}), tmp_path / "c.pt")
+    m2 = load_init(path, 2, config_override={"dense_slope_ridge": 0.01})
+    assert m2.config.dense_slope_ridge == 0.01
+    for k, v in model.state_dict().items():            # same weights, only the densify changes
+        assert torch.equal(m2.state_dict()[k], v), k
+    assert load_init(path, 3, config_override={"dense_slope_ridge": None}).config.dense_slope_ridge is None
+    with pytest.raises(ConfigError, match="frozen.*dense_slope_ridge=None"):
+        load_init(path, 3, config_override={"dense_slope_ridge": 0.01})   # Stage 2's decoder is frozen
+    with pytest.raises(ConfigError, match="cannot be overridden"):
+        load_init(path, 2, config_override={"hidden_channels": 8})
 
 
 def test_load_init_keeps_frozen_modules_and_refreshes_changed_ones(cfg, tmp_path):
