@@ -583,3 +583,40 @@ class TestSimulatedPrior:
         x = np.array([[1.0, 0.0, 0.0, 4.0]])
         valid = np.array([[True, False, False, True]])
         np.testing.assert_array_equal(fill_holes_nearest(x, valid), [[1.0, 1.0, 4.0, 4.0]])
+
+    def test_flip_is_the_mean_of_the_frame_and_its_mirror(self, icl):
+        # onnx:PATH#flip averages the inverse depth of the frame and of its mirror (un-mirrored);
+        # bilinear resizing with pixel centres commutes with the mirror, so the result equals the
+        # mean of two plain runs up to float rounding (rtol 1e-5, the exactness test's tolerance)
+        plain = make_prior(f"onnx:{shared_path(*FASTDEPTH)}", intra_op_threads=2)
+        flip = make_prior(f"onnx:{shared_path(*FASTDEPTH)}#flip", intra_op_threads=2)
+        assert flip.name == "onnx:fastdepth_224#flip" and plain.name == "onnx:fastdepth_224"
+        img, gt, _ = icl[3]
+        a = plain.run(img, None)[0].raw
+        b = plain.run(np.ascontiguousarray(img[:, ::-1]), None)[0].raw[:, ::-1]
+        got = flip.run(img, None)[0]
+        np.testing.assert_allclose(got.raw, 0.5 * (a + b), rtol=1e-5, atol=1e-7)
+        assert np.abs(a - b).max() > 1e-3 * a.max()            # the mirror's prediction differs
+        assert scaled_absrel(got.prior, gt, np.ones_like(gt, bool))[0] < 0.25
+
+
+class TestFlipSpec:
+    def test_pointwise_model_is_flip_invariant(self, tmp_path):
+        p = write_model(tmp_path, mean_graph())
+        img = gradient_image(32, 48)
+        a = make_prior(f"onnx:{p}").run(img, None)[0].raw
+        b = make_prior(f"onnx:{p}#flip").run(img, None)[0].raw
+        np.testing.assert_allclose(b, a, rtol=1e-6)
+
+    def test_unknown_flag_suggests(self, tmp_path):
+        p = write_model(tmp_path, mean_graph())
+        with pytest.raises(ConfigError, match="unknown flag 'flp'.*did you mean 'flip'"):
+            make_prior(f"onnx:{p}#flp")
+        with pytest.raises(ConfigError, match="needs a model path"):
+            make_prior("onnx:#flip")
+
+    def test_stateful_model_cannot_flip(self, tmp_path):
+        p = write_model(tmp_path, stateful_graph(), state_inputs=[{"name": "cache", "shape": [1, 4]}],
+                        state_outputs=["cache_out"])
+        with pytest.raises(ConfigError, match="stateful"):
+            make_prior(f"onnx:{p}#flip")

@@ -20,6 +20,12 @@ differently on an AVX2 machine than on the Intel Xeon (VNNI) machines of earlier
 wrong on some frames (ICL frame 200, uniform-median AbsRel 0.50 instead of 0.19). Not fusing
 them computes in float on the dequantized tensors, which is the graph's own definition:
 FastDepth 224×224 costs ~28 ms instead of ~21 ms on this 2-core machine (docs/prior.md).
+
+Test-time flip (``onnx:PATH#flip``, or ``OnnxPriorConfig(flip_average=True)``): the network also
+runs on the mirrored input and R_t is the mean of the two inverse depths, un-mirrored, at the
+network resolution (a pixel valid in only one of them takes that one). Twice the network time;
+on the validation worlds it lowers FastDepth's median-scaled AbsRel by 1–7 % (docs/prior.md).
+A stateful model cannot be flipped (its caches would mix two views).
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from __future__ import annotations
 import difflib
 import json
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +66,7 @@ class OnnxPriorConfig:
     providers: tuple[str, ...] = ("CPUExecutionProvider",)  # onnxruntime providers, in order
     intra_op_threads: int = 0                                # 0 = onnxruntime's default
     exact_qdq: bool = True   # quantized graphs in float on dequantized tensors (module docstring)
+    flip_average: bool = False  # test-time flip: mean inverse depth of the frame and its mirror
 
     def __post_init__(self) -> None:
         if isinstance(self.providers, str) or not self.providers or \
@@ -67,8 +74,9 @@ class OnnxPriorConfig:
             raise ConfigError(f"prior.providers must be a non-empty sequence of provider names, got {self.providers!r}")
         if not isinstance(self.intra_op_threads, int) or self.intra_op_threads < 0:
             raise ConfigError(f"prior.intra_op_threads must be an int ≥ 0, got {self.intra_op_threads!r}")
-        if not isinstance(self.exact_qdq, bool):
-            raise ConfigError(f"prior.exact_qdq must be a bool, got {self.exact_qdq!r}")
+        for name in ("exact_qdq", "flip_average"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"prior.{name} must be a bool, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -278,7 +286,10 @@ class OnnxPrior:
         if self.sidecar.sha256 is not None and file_sha256(self.model_path) != self.sidecar.sha256:
             raise ConfigError(f"sidecar {side_path} is for a different model (sha256 {self.sidecar.sha256[:12]}…), "
                               f"not {self.model_path}")
-        self.name = f"onnx:{self.model_path.stem}"
+        self.name = f"onnx:{self.model_path.stem}" + ("#flip" if self.config.flip_average else "")
+        if self.config.flip_average and self.sidecar.state:
+            raise ConfigError(f"prior {self.name}: test-time flip is not defined for a stateful model "
+                              f"(sidecar {side_path} declares state tensors)")
         self._session = self._open_session()
         self._check_io()
         self._mean = np.asarray(self.sidecar.mean, np.float32)
@@ -383,16 +394,16 @@ class OnnxPrior:
         if state is not None:
             feeds.update(state.tensors)
         outs = self._session.run(self._fetch, feeds)
-        net = np.asarray(outs[0])
-        squeezed = np.squeeze(net)
-        if squeezed.ndim != 2:
-            raise ConfigError(f"sidecar {self.sidecar.source}: output {self.sidecar.output_name!r} has shape "
-                              f"{list(net.shape)}, expected one [h, w] map")
-        r = squeezed.astype(np.float64)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            good = np.isfinite(r) & (r > 0)
-            # "depth" → relative inverse depth 1/d; d ≤ 0 or non-finite is invalid (0).
-            inv = np.where(good, 1.0 / r, 0.0) if self.sidecar.output == "depth" else np.where(good, r, 0.0)
+        inv, good = self._inverse(outs[0])
+        if self.config.flip_average:
+            x = feeds[self.sidecar.input_name]
+            mirrored = np.ascontiguousarray(x[..., ::-1] if self.sidecar.layout == "nchw" else x[..., ::-1, :])
+            inv_m, good_m = self._inverse(self._session.run([self.sidecar.output_name],
+                                                            {self.sidecar.input_name: mirrored})[0])
+            inv_m, good_m = inv_m[:, ::-1], good_m[:, ::-1]
+            both = good & good_m
+            inv = np.where(both, 0.5 * (inv + inv_m), np.where(good, inv, inv_m))
+            good = good | good_m
         raw, _ = upsample_bilinear(inv, good, H, W)
         new_state = None
         if self.stateful:
@@ -405,10 +416,38 @@ class OnnxPrior:
                 new_state.tensors[s.input] = a.astype(s.dtype, copy=False)
         return make_output(raw), new_state
 
+    def _inverse(self, net: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The network output → (relative inverse depth [h, w] float64, valid mask)."""
+        net = np.asarray(net)
+        squeezed = np.squeeze(net)
+        if squeezed.ndim != 2:
+            raise ConfigError(f"sidecar {self.sidecar.source}: output {self.sidecar.output_name!r} has shape "
+                              f"{list(net.shape)}, expected one [h, w] map")
+        r = squeezed.astype(np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            good = np.isfinite(r) & (r > 0)
+            # "depth" → relative inverse depth 1/d; d ≤ 0 or non-finite is invalid (0).
+            inv = np.where(good, 1.0 / r, 0.0) if self.sidecar.output == "depth" else np.where(good, r, 0.0)
+        return inv, good
+
+
+SPEC_FLAGS = ("flip",)   # onnx:PATH#flip
+
 
 def from_spec(arg: str | None, **ctx: Any) -> OnnxPrior:
-    """``onnx:PATH`` with options ``providers``, ``intra_op_threads``, ``sidecar`` or ``config``."""
+    """``onnx:PATH`` or ``onnx:PATH#flip`` (test-time flip), with options ``providers``,
+    ``intra_op_threads``, ``sidecar`` or ``config``."""
     check_options("onnx", ctx, ("providers", "intra_op_threads", "sidecar", "config"))
+    flags: set[str] = set()
+    if arg and "#" in arg:
+        arg, _, tail = arg.rpartition("#")
+        for f in tail.split(","):
+            if f not in SPEC_FLAGS:
+                hint = difflib.get_close_matches(f, SPEC_FLAGS, n=1)
+                raise ConfigError(f"unknown flag {f!r} in onnx prior spec '#{tail}'"
+                                  + (f"; did you mean {hint[0]!r}?" if hint else "")
+                                  + f" (known: {', '.join(SPEC_FLAGS)})")
+            flags.add(f)
     if not arg:
         raise ConfigError("the onnx prior needs a model path: 'onnx:PATH'")
     config = ctx.get("config")
@@ -422,4 +461,6 @@ def from_spec(arg: str | None, **ctx: Any) -> OnnxPrior:
         if "intra_op_threads" in ctx:
             kw["intra_op_threads"] = ctx["intra_op_threads"]
         config = OnnxPriorConfig(**kw)
+    if "flip" in flags:
+        config = replace(config, flip_average=True)
     return OnnxPrior(Path(arg).expanduser(), sidecar=ctx.get("sidecar"), config=config)
