@@ -253,6 +253,24 @@ def load_init(path: str | Path, stage: int, *, fresh: bool = False,
     return model
 
 
+def derive_checkpoint(path: str | Path, out: str | Path, **override) -> Path:
+    """A copy of checkpoint ``path`` with ``INIT_OVERRIDABLE`` config fields changed and the same
+    weights (an inference-time choice, e.g. the densify of the shipped calibrator); the config
+    hash is recomputed and ``metrics["derived"]`` records the source's hash and the change."""
+    ck = read_checkpoint(path)
+    for k in override:
+        if k not in INIT_OVERRIDABLE:
+            raise ConfigError(f"derive_checkpoint: {k!r} cannot be changed (only {sorted(INIT_OVERRIDABLE)})")
+    base = {**{k: v for k, v in CALIBRATOR_KEYS_ADDED.items() if k not in ck["config"]}, **ck["config"]}
+    cfg = asdict(replace(_rebuild(CalibratorConfig, base, f"checkpoint {path}: config"), **override))
+    tcfg = dict(ck["train_config"])
+    metrics = dict(ck["metrics"])
+    metrics["derived"] = {"from_config_hash": ck["config_hash"], "override": _jsonable(override),
+                          "previous": metrics.get("derived")}
+    new = {**ck, "config": cfg, "train_config": tcfg, "config_hash": config_hash(cfg, tcfg), "metrics": metrics}
+    return save_checkpoint(new, out)
+
+
 # ------------------------------------------------------------------ data
 
 def sequence_roots(config: TrainConfig, *, generate: bool = True) -> dict[str, list[Path]]:
@@ -731,7 +749,7 @@ def main_train(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["FORMAT_VERSION", "TrainConfig", "config_hash", "depth_metrics", "epoch_batches", "evaluate",
+__all__ = ["FORMAT_VERSION", "TrainConfig", "config_hash", "depth_metrics", "derive_checkpoint", "epoch_batches", "evaluate",
            "load_checkpoint", "main_train", "make_checkpoint", "make_dataset", "read_checkpoint", "save_checkpoint",
            "sequence_roots", "set_trainable", "stage1_loss", "stage2_loss", "stage3_chunk", "sweep_w9", "train",
            "train_config_from_dict", "train_stage"]

@@ -250,6 +250,23 @@ def test_load_init_config_override_only_where_the_stage_trains_it(cfg, tmp_path)
         load_init(path, 2, config_override={"hidden_channels": 8})
 
 
+def test_derive_checkpoint_changes_only_the_config(cfg, tmp_path):
+    from models.train import derive_checkpoint
+    torch.manual_seed(5)
+    src = save_checkpoint(make_checkpoint(RideCalibrator(), cfg, 3, {"val": {"abs_rel": 0.1}}), tmp_path / "a.pt")
+    out = derive_checkpoint(src, tmp_path / "b.pt", dense_slope_ridge=0.001)
+    a, b = read_checkpoint(src), read_checkpoint(out)
+    assert b["config"]["dense_slope_ridge"] == 0.001 and a["config"]["dense_slope_ridge"] is None
+    assert b["train_config"] == a["train_config"]                     # how it was trained is unchanged
+    assert b["metrics"]["derived"] == {"from_config_hash": a["config_hash"],
+                                       "override": {"dense_slope_ridge": 0.001}, "previous": None}
+    assert b["metrics"]["val"] == a["metrics"]["val"] and b["config_hash"] != a["config_hash"]
+    assert all(torch.equal(a["state_dict"][k], v) for k, v in b["state_dict"].items())
+    assert load_checkpoint(out).config.dense_slope_ridge == 0.001
+    with pytest.raises(ConfigError, match="cannot be changed"):
+        derive_checkpoint(src, tmp_path / "c.pt", hidden_channels=8)
+
+
 def test_load_init_keeps_frozen_modules_and_refreshes_changed_ones(cfg, tmp_path):
     # a Stage-2 checkpoint whose temporal GRU had another input width (as before the depth-history
     # cue): Stage 3 starts with encoder/reliability/spatial exactly as saved, the changed GRU fresh
