@@ -61,10 +61,10 @@ def load(root: Path, key: str, prior: str, mode: str, kind: str = "results"):
     return json.loads(p.read_text()) if p.is_file() else None
 
 
-def runs(root: Path, mode: str, kind: str):
+def runs(root: Path, mode: str, kind: str, prior: str = "fastdepth"):
     """(title, run JSON) of every dataset with a FastDepth run of this mode and kind."""
     for key, title in DATASETS:
-        d = load(root, key, "fastdepth", mode, kind)
+        d = load(root, key, prior, mode, kind)
         if d is not None:
             yield title, d
 
@@ -144,6 +144,14 @@ def main() -> None:
         ok = lambda c: "✓" if c else "✗"
         print(f"Absolute bar with this prior: RIDE δ1 {r['delta1']:.4f} ({ok(r['delta1'] >= 0.93)} ≥ 0.93), "
               f"AbsRel {r['abs_rel']:.4f} ({ok(r['abs_rel'] <= 0.09)} ≤ 0.09)\n")
+    flip_checks = []
+    if load(root, "icl", "fastdepthflip", "reloc", "clean") is not None:
+        for mode in ("rgbd", "reloc"):
+            print(f"\n### Table 5 — {mode} anchors, FastDepth with test-time flip, uninterrupted routes\n")
+            for title, d in runs(root, mode, "clean", "fastdepthflip"):
+                print_table(f"**{title}** ({d['config']['n_frames']} frames)", CLEAN_HEAD,
+                            lambda n: clean_row(label(n), d["methods"][n]), d["methods"])
+                flip_checks += bars(title, mode, d["methods"])
     print("\n### Bars\n")
     print("Accuracy (Table 1, uninterrupted routes):\n")
     print("\n".join(checks))
@@ -151,6 +159,13 @@ def main() -> None:
     if icl is not None:
         r = icl["methods"]["ride"]
         print(f"- icl_livingroom1 reloc: RIDE δ1 {r['delta1']:.4f} ({'✓' if r['delta1'] >= 0.93 else '✗'} ≥ 0.93), "
+              f"AbsRel {r['abs_rel']:.4f} ({'✓' if r['abs_rel'] <= 0.09 else '✗'} ≤ 0.09)")
+    flip = load(root, "icl", "fastdepthflip", "reloc", "clean")
+    if flip is not None:
+        r = flip["methods"]["ride"]
+        print("\nAccuracy with the test-time flip (Table 5):\n")
+        print("\n".join(flip_checks))
+        print(f"- icl_livingroom1 reloc, flip: RIDE δ1 {r['delta1']:.4f} ({'✓' if r['delta1'] >= 0.93 else '✗'} ≥ 0.93), "
               f"AbsRel {r['abs_rel']:.4f} ({'✓' if r['abs_rel'] <= 0.09 else '✗'} ≤ 0.09)")
     print("\nOutage (Table 1b):\n")
     print("\n".join(outage_checks))
