@@ -7,14 +7,17 @@ set -euo pipefail
 # MODES=reloc reruns only the reloc rows (e.g. after a front-end change); default: both modes.
 CKPT=${1:-models/checkpoints/ride_calibrator.pt}
 OUT=${2:-docs/results}
-FD=onnx:../shared/models/fastdepth/fastdepth_224.onnx
+# FD / FDKEY: the prior and its file-name key, e.g. the test-time flip (Table 5):
+#   FD='onnx:../shared/models/fastdepth/fastdepth_224.onnx#flip' FDKEY=fastdepthflip PRIOR_STUDY= docs/scripts/results_clean.sh
+FD=${FD:-onnx:../shared/models/fastdepth/fastdepth_224.onnx}
+FDKEY=${FDKEY:-fastdepth}
 M=ride,robust_scale_spatial,uniform_median,robust_scale,least_squares
 for mode in ${MODES:-rgbd reloc}; do
   .venv/bin/ride eval ../shared/data/icl_livingroom1 --map runs/icl_every10.ply --prior "$FD" --anchors $mode \
-    --every 2 --checkpoint "$CKPT" --methods $M --quiet --json "$OUT/clean_icl_fastdepth_$mode.json"
+    --every 2 --checkpoint "$CKPT" --methods $M --quiet --json "$OUT/clean_icl_${FDKEY}_$mode.json"
   for s in 1 9 15; do
     .venv/bin/ride eval runs/test_seeds/seed_$s --map runs/test_seeds/seed_$s/map.ply --prior "$FD" --anchors $mode \
-      --every 1 --checkpoint "$CKPT" --methods $M --quiet --json "$OUT/clean_synth${s}_fastdepth_$mode.json"
+      --every 1 --checkpoint "$CKPT" --methods $M --quiet --json "$OUT/clean_synth${s}_${FDKEY}_$mode.json"
   done
 done
 # Table 4: the ICL reloc route with the simulated prior (ground truth through the error model of

@@ -23,8 +23,9 @@ FastDepth 224×224 costs ~28 ms instead of ~21 ms on this 2-core machine (docs/p
 
 Test-time flip (``onnx:PATH#flip``, or ``OnnxPriorConfig(flip_average=True)``): the network also
 runs on the mirrored input and R_t is the mean of the two inverse depths, un-mirrored, at the
-network resolution (a pixel valid in only one of them takes that one). Twice the network time;
-on the validation worlds it lowers FastDepth's median-scaled AbsRel by 1–7 % (docs/prior.md).
+network resolution (a pixel valid in only one of them takes that one). Twice the network time.
+With FastDepth on the validation worlds it lowers the uniform-median AbsRel by 2–6 % on three
+of four worlds (2 % higher on the fourth) and RIDE's TGE by 11–17 % on all (docs/prior.md).
 A stateful model cannot be flipped (its caches would mix two views).
 """
 
