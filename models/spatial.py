@@ -40,7 +40,6 @@ N_SPARSE_PROMPTS = 5
 DENSE_SIGMAS = (0.04, 0.10)   # σ_s of the densified residual, share of the image width
 DENSE_SIGMA_LOG_PRIOR = 0.1   # σ_p, nepers of log P
 DENSE_TAU = 0.05              # Σ k w below this fades the densified residual to 0
-DENSE_SLOPE_RIDGE = 0.01      # λ of the local-linear fit (CalibratorConfig.dense_slope_ridge), neper²
 N_DENSE_PROMPTS = 2 * len(DENSE_SIGMAS)
 N_PROMPTS = N_SPARSE_PROMPTS + N_DENSE_PROMPTS
 SPATIAL_BOUND = 0.3   # Eq. 10
@@ -88,38 +87,6 @@ def densify(uv: Tensor,             # [B, M, 2] px in the H×W frame
     follows a prior whose depth range is compressed or stretched (a residual linear in log
     depth), which local-constant can only flatten; b → 0 where the anchors' log P has no spread
     or there are none."""
-    (H, W), (h, w) = image_hw, out_hw
-    B, M, K = values.shape
-    live = live & torch.isfinite(uv).all(-1)
-    uvf = torch.where(torch.isfinite(uv), uv, 0.0)
-    cx = torch.floor((uvf[..., 0] + 0.5) * (w / W)).long().clamp(0, w - 1)
-    cy = torch.floor((uvf[..., 1] + 0.5) * (h / H)).long().clamp(0, h - 1)
-    idx = (cy * w + cx).unsqueeze(1)                                         # [B, 1, M]
-    lv = live.to(values.dtype).unsqueeze(1)                                  # [B, 1, M]
-    vals = values.transpose(1, 2) * lv                                       # [B, K, M]
-    sums = vals.new_zeros(B, K, h * w).scatter_add(2, idx.expand(B, K, M), vals)
-    counts = lv.new_zeros(B, 1, h * w).scatter_add(2, idx, lv)
-    return sums.view(B, K, h, w), counts.view(B, 1, h, w)
-
-
-def densify(uv: Tensor,             # [B, M, 2] px in the H×W frame
-            values: Tensor,         # [B, M] per-anchor values (finite where weights > 0)
-            weights: Tensor,        # [B, M] ≥ 0, 0 = not drawn
-            log_p_anchor: Tensor,   # [B, M] log P at the anchors (finite where weights > 0)
-            log_p_cells: Tensor,    # [B, 1, h, w] log P area-averaged to the output grid
-            image_hw: tuple[int, int],
-            slope_ridge: float | None = None,
-            ) -> Tensor:
-    """Joint-bilateral kernel regression of the anchor values onto the h×w grid (channels 5–8 of
-    the module docstring): [B, 2·len(DENSE_SIGMAS), h, w] as (value, support) per scale.
-
-    ``slope_ridge`` None: local-constant, value = Σ k v / (Σ k + τ). A float λ: local-linear in
-    log P, value = a of the weighted fit v_i ≈ a + b (log p_i − log P(x)) with the ridge λ b²
-    and τ a² (the same fade-out as local-constant), in closed form from the moments
-    S0 = Σk + τ, S1 = Σk d, S2 = Σk d² + λ, T0 = Σk v, T1 = Σk d v:
-    a = (S2 T0 − S1 T1) / (S0 S2 − S1²). The determinant is ≥ λ S0 > 0 (Cauchy–Schwarz), so it
-    is defined everywhere; it extrapolates a prior whose depth range is compressed or stretched
-    (a residual that is linear in log depth), which local-constant can only flatten."""
     (H, W), (h, w) = image_hw, log_p_cells.shape[-2:]
     B = uv.shape[0]
     live = weights > 0

@@ -124,13 +124,18 @@ def _tuples(x):
 CALIBRATOR_KEYS_ADDED = {"dense_slope_ridge": None}   # 2026-12-18: local-linear densified prompts
 
 
+def _with_added_keys(config: dict) -> dict:
+    """A stored calibrator config with the ``CALIBRATOR_KEYS_ADDED`` it lacks filled in."""
+    return {**{k: v for k, v in CALIBRATOR_KEYS_ADDED.items() if k not in config}, **config}
+
+
 def _rebuild(cls, d: dict, what: str):
     """A frozen dataclass from its asdict form; unknown or missing keys are errors (except the
     ``CALIBRATOR_KEYS_ADDED`` of a calibrator config, filled with their old behaviour)."""
     if not isinstance(d, dict):
         raise ConfigError(f"{what}: expected a mapping, got {type(d).__name__}")
     if cls is CalibratorConfig:
-        d = {**{k: v for k, v in CALIBRATOR_KEYS_ADDED.items() if k not in d}, **d}
+        d = _with_added_keys(d)
     names = {f.name for f in fields(cls)}
     if set(d) != names:
         raise ConfigError(f"{what}: unknown keys {sorted(set(d) - names)}, missing keys {sorted(names - set(d))}")
@@ -194,7 +199,7 @@ def load_checkpoint(path: str | Path, *, return_dict: bool = False):
     Raises ConfigError with the reason. Returns the model in eval mode (and the dict if asked)."""
     ck = read_checkpoint(path)
     cfg = _rebuild(CalibratorConfig, ck["config"], f"checkpoint {path}: config")
-    stored = {**{k: v for k, v in CALIBRATOR_KEYS_ADDED.items() if k not in ck["config"]}, **ck["config"]}
+    stored = _with_added_keys(ck["config"])
     if _jsonable(asdict(cfg)) != _jsonable(stored):
         raise ConfigError(f"checkpoint {path}: config does not round-trip")
     model = RideCalibrator(cfg)
@@ -261,7 +266,7 @@ def derive_checkpoint(path: str | Path, out: str | Path, **override) -> Path:
     for k in override:
         if k not in INIT_OVERRIDABLE:
             raise ConfigError(f"derive_checkpoint: {k!r} cannot be changed (only {sorted(INIT_OVERRIDABLE)})")
-    base = {**{k: v for k, v in CALIBRATOR_KEYS_ADDED.items() if k not in ck["config"]}, **ck["config"]}
+    base = _with_added_keys(ck["config"])
     cfg = asdict(replace(_rebuild(CalibratorConfig, base, f"checkpoint {path}: config"), **override))
     tcfg = dict(ck["train_config"])
     metrics = dict(ck["metrics"])
