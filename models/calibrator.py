@@ -27,7 +27,7 @@ from models.reliability import NEIGHBOURS, AnchorReliability, anchor_residuals
 from models.scale_memory import GlobalScaleMemory, cauchy_weights, scale_from_weights, support_stats
 from models.spatial import N_PROMPTS, SpatialDecoder, anchor_prompts
 from models.state import G_CHANNELS, HIDDEN_CHANNELS, TEMPORAL_STRIDE, CalibratorState, init_state
-from models.temporal import FlowInputs, TemporalModule, pool_depth
+from models.temporal import FlowInputs, HistoryAnchors, TemporalModule, pool_depth
 from ride.calibration.scale import MAD_EPS, MIN_SCALE_ANCHORS
 from ride.errors import ConfigError, InvalidInputError
 
@@ -49,6 +49,9 @@ class CalibratorConfig:
     # densified prompts (models/spatial.py::densify): None = local-constant kernel regression (the
     # checkpoints before 2026-12-18), λ > 0 = local-linear in log P with ridge λ on the slope
     dense_slope_ridge: float | None = None
+    # depth-history cue (models/temporal.py::reanchor_history): None = as the checkpoints before
+    # 2026-12-18 were trained; σ > 0 (share of the image width) = ρ re-anchored at the current anchors
+    history_anchor_sigma: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("stem_channels", "reliability_hidden", "neighbours", "memory_hidden", "hidden_channels",
@@ -65,6 +68,9 @@ class CalibratorConfig:
         r = self.dense_slope_ridge
         if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not r > 0):
             raise ConfigError(f"calibrator.dense_slope_ridge must be None or a number > 0, got {r!r}")
+        r = self.history_anchor_sigma
+        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not r > 0):
+            raise ConfigError(f"calibrator.history_anchor_sigma must be None or a number > 0, got {r!r}")
 
 
 @dataclass(slots=True)
@@ -179,9 +185,14 @@ class RideCalibrator(nn.Module):
         base = log_p + upd.alpha_global.view(B, 1, 1, 1) + delta_sp                       # before δ_tmp
         live_share = F.adaptive_avg_pool2d(live.to(base.dtype), hw8)
         current = F.adaptive_avg_pool2d(torch.where(live, base, 0.0), hw8) / live_share.clamp_min(1e-3)
+        hist_anchors = None
+        if c.history_anchor_sigma is not None:
+            hist_anchors = HistoryAnchors(x.uv, torch.where(res.valid, cw.weights, 0.0),
+                                          torch.log(torch.where(res.valid, res.p, 1.0)),
+                                          F.adaptive_avg_pool2d(log_p, hw8), (H, W), c.history_anchor_sigma)
         tmp = self.temporal(state.hidden, state.has_prev, state.depth_prev, current, x.flow, f2,
                             F.adaptive_avg_pool2d(log_prior, hw8), F.avg_pool2d(prompts, 2), upd.alpha_global,
-                            F.avg_pool2d(q_sp, 2), (H, W))                                  # Eq. 13–14
+                            F.avg_pool2d(q_sp, 2), (H, W), hist_anchors)                    # Eq. 13–14
 
         log_depth = base + tmp.delta_tmp                                                  # Eq. 15
         valid = upd.initialised.view(B, 1, 1, 1) & live & torch.isfinite(log_depth)

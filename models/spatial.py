@@ -75,9 +75,11 @@ def densify(uv: Tensor,             # [B, M, 2] px in the H×W frame
             log_p_cells: Tensor,    # [B, 1, h, w] log P area-averaged to the output grid
             image_hw: tuple[int, int],
             slope_ridge: float | None = None,
+            sigmas: tuple[float, ...] = DENSE_SIGMAS,
             ) -> Tensor:
     """Joint-bilateral kernel regression of the anchor values onto the h×w grid (channels 5–8 of
-    the module docstring): [B, 2·len(DENSE_SIGMAS), h, w] as (value, support) per scale.
+    the module docstring): [B, 2·len(sigmas), h, w] as (value, support) per spatial scale σ_s
+    (a share of the image width; the prompts use ``DENSE_SIGMAS``).
 
     ``slope_ridge`` None: local-constant, value = Σ k v / (Σ k + τ). A float λ: local-linear in
     log P. With d_i = log p_i − log P(x) and the kernel-weighted moments S0 = Σk, d̄ = Σk d / S0,
@@ -102,7 +104,7 @@ def densify(uv: Tensor,             # [B, M, 2] px in the H×W frame
     bilateral = -dl * dl / (2 * DENSE_SIGMA_LOG_PRIOR ** 2)
     wt = torch.where(live, weights, 0.0)[:, None, None, :]
     out = []
-    for frac in DENSE_SIGMAS:
+    for frac in sigmas:
         sigma = frac * W
         k = torch.exp(bilateral - (dx2 + dy2) / (2 * sigma * sigma)) * wt      # [B, h, w, M]
         k_sum = k.sum(-1)

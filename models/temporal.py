@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from models.spatial import N_PROMPTS
+from models.spatial import N_PROMPTS, densify
 
 TEMPORAL_BOUND = 0.3   # Eq. 14
 UPSAMPLE = 2           # learned convex upsampling factor (stride 8 → 4)
@@ -118,6 +118,41 @@ def depth_history_cue(depth_prev: Tensor,  # [B, 2, h, w] state (pool_depth of D
     return rho, omega
 
 
+class HistoryAnchors(NamedTuple):
+    """The current frame's anchors, for re-anchoring the depth-history cue (``reanchor_history``)."""
+    uv: Tensor            # [B, M, 2] px in the H×W frame
+    weights: Tensor       # [B, M] ≥ 0 (the Eq. 6 weights w = η κ; 0 = not scale-valid)
+    log_p: Tensor         # [B, M] log P at the anchors (finite where weights > 0)
+    log_p_cells: Tensor   # [B, 1, h, w] log P area-averaged to the stride-8 grid
+    image_hw: tuple[int, int]
+    sigma: float          # σ_s of the kernel, share of the image width
+
+
+def reanchor_history(rho: Tensor,      # [B, 1, h, w] ρ of ``depth_history_cue``
+                     omega: Tensor,    # [B, 1, h, w] ω
+                     anchors: HistoryAnchors,
+                     ) -> Tensor:
+    """ρ with what the current anchors contradict taken out: ρ − Σk ρ(u_i) / (Σk + τ), the
+    joint-bilateral kernel regression (``spatial.densify``, local-constant, one scale σ) of ρ
+    read at the anchors (bilinear, ω-normalised: B(ρω) / B(ω)), each weighted by w_i B(ω)(u_i). The current estimate log P + α + δ_sp fits
+    the anchors, so ρ at an anchor is the error of the carried depth there, and its smooth
+    interpolation is the stale part of the history: an error the memory would otherwise keep
+    pulling toward. Far from anchors (Σk w ω → 0) ρ is unchanged; clipped to ±HISTORY_CLIP."""
+    B, _, h, w = rho.shape
+    H, W = anchors.image_hw
+    # px → the normalised coordinate of the h×w cell grid (cell i's centre is (i + ½)·W/w − ½ px)
+    gx = ((anchors.uv[..., 0] + 0.5) * (w / W) - 0.5) * (2.0 / max(w - 1, 1)) - 1.0
+    gy = ((anchors.uv[..., 1] + 0.5) * (h / H) - 0.5) * (2.0 / max(h - 1, 1)) - 1.0
+    grid = torch.stack([gx, gy], -1).unsqueeze(1)                              # [B, 1, M, 2]
+    at = F.grid_sample(torch.cat([rho * omega, omega], 1), grid, mode="bilinear", padding_mode="border",
+                       align_corners=True)[:, :, 0]                            # [B, 2, M]
+    om = at[:, 1].clamp(0.0, 1.0)
+    rho_at = torch.where(om > 1e-3, at[:, 0] / om.clamp_min(1e-3), 0.0)        # normalised: ω-weighted ρ
+    fit = densify(anchors.uv, rho_at, anchors.weights * om, anchors.log_p, anchors.log_p_cells,
+                  anchors.image_hw, sigmas=(anchors.sigma,))[:, :1]
+    return torch.where(omega > 0, (rho - fit).clamp(-HISTORY_CLIP, HISTORY_CLIP), 0.0)
+
+
 class FlowInputs(NamedTuple):
     """Current-to-previous flow of frame t at full resolution."""
     backward: Tensor    # [B, 2, H, W] px, b_t
@@ -170,6 +205,7 @@ class TemporalModule(nn.Module):
                 alpha_global: Tensor,         # [B]
                 q_sp: Tensor,                 # [B, 1, h, w] spatial logits at h×w
                 out_hw: tuple[int, int],      # (H, W) of δ_tmp
+                anchors: HistoryAnchors | None = None,  # re-anchor ρ (reanchor_history); None = as trained
                 ) -> TemporalOutput:
         B, _, h, w = hidden_prev.shape
         if flow is None:
@@ -181,6 +217,8 @@ class TemporalModule(nn.Module):
             cues = torch.cat([F.adaptive_avg_pool2d(flow.confidence, (h, w)),
                               F.adaptive_avg_pool2d(flow.in_bounds.to(f2.dtype), (h, w))], 1)
             rho, omega = depth_history_cue(depth_prev, flow.backward, flow.confidence, current)
+            if anchors is not None:
+                rho = reanchor_history(rho, omega, anchors)
             rho_w = rho * omega
         prev_ok = has_prev.to(aligned.dtype).view(B, 1, 1, 1)
         aligned, rho_w, omega = aligned * prev_ok, rho_w * prev_ok, omega * prev_ok

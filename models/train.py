@@ -121,7 +121,8 @@ def _tuples(x):
 
 # Keys added to CalibratorConfig after checkpoints had been written without them, each with the
 # value that reproduces how those checkpoints compute (a checkpoint written since carries the key).
-CALIBRATOR_KEYS_ADDED = {"dense_slope_ridge": None}   # 2026-12-18: local-linear densified prompts
+CALIBRATOR_KEYS_ADDED = {"dense_slope_ridge": None,      # 2026-12-18: local-linear densified prompts
+                         "history_anchor_sigma": None}   # 2026-12-18: re-anchored depth-history cue
 
 
 def _with_added_keys(config: dict) -> dict:
@@ -213,7 +214,8 @@ def load_checkpoint(path: str | Path, *, return_dict: bool = False):
 
 # Config fields a stage may change when it starts from a checkpoint (no parameter shape depends on
 # them), with the first stage whose modules they change: a frozen module keeps its training's value.
-INIT_OVERRIDABLE = {"dense_slope_ridge": 2}   # densified prompts feed the spatial decoder (Stage 2)
+INIT_OVERRIDABLE = {"dense_slope_ridge": 2,      # densified prompts feed the spatial decoder (Stage 2)
+                    "history_anchor_sigma": 3}   # the depth-history cue feeds the temporal module (Stage 3)
 
 
 def load_init(path: str | Path, stage: int, *, fresh: bool = False,
@@ -717,6 +719,10 @@ def main_train(argv: list[str] | None = None) -> int:
     p.add_argument("--dense-slope-ridge", default=None, metavar="LAMBDA|none",
                    help="densified prompts: local-linear with this ridge, or 'none' (local-constant); with "
                         "--init it overrides the checkpoint's value for a stage that trains the spatial decoder")
+    p.add_argument("--history-anchor-sigma", default=None, metavar="SIGMA|none",
+                   help="depth-history cue re-anchored at the current anchors with this kernel width (share "
+                        "of the image width), or 'none'; with --init it overrides the checkpoint's value "
+                        "for Stage 3")
     p.add_argument("--tgm-corr", default=None, choices=list(TGM_CORRESPONDENCES),
                    help="L_TGM correspondences: the input flow (default) or the reference depth + poses")
     a = p.parse_args(argv)
@@ -731,15 +737,17 @@ def main_train(argv: list[str] | None = None) -> int:
         kw["tgm_correspondences"] = a.tgm_corr
     if a.prior_weights is not None:
         kw["priors"] = PriorMixConfig(weights=tuple(a.prior_weights), onnx_path=a.onnx_prior)
-    override = None
-    if a.dense_slope_ridge is not None:
+    override = {}
+    for flag, key in (("--dense-slope-ridge", "dense_slope_ridge"), ("--history-anchor-sigma", "history_anchor_sigma")):
+        v = getattr(a, key)
+        if v is None:
+            continue
         try:
-            ridge = None if a.dense_slope_ridge == "none" else float(a.dense_slope_ridge)
+            override[key] = None if v == "none" else float(v)
         except ValueError:
-            raise ConfigError(f"ride train --dense-slope-ridge: expected a number or 'none', "
-                              f"got {a.dense_slope_ridge!r}") from None
-        kw["model"] = CalibratorConfig(dense_slope_ridge=ridge)
-        override = {"dense_slope_ridge": ridge}
+            raise ConfigError(f"ride train {flag}: expected a number or 'none', got {v!r}") from None
+    if override:
+        kw["model"] = CalibratorConfig(**override)
     cfg = TrainConfig(**kw)
     if a.sweep_w9:
         r = sweep_w9(cfg, a.sweep_w9, Path(a.out) / "w9_sweep", stage2_checkpoint=a.init or Path(a.out) / "stage2.pt",
@@ -749,7 +757,7 @@ def main_train(argv: list[str] | None = None) -> int:
     stage = "all" if a.stage == "all" else int(a.stage)
     if a.fresh and not a.init:
         raise ConfigError("ride train --fresh needs --init (the checkpoint whose frozen modules to keep)")
-    r = train(stage, cfg, a.out, resume=a.resume, init_checkpoint=a.init, fresh=a.fresh, config_override=override)
+    r = train(stage, cfg, a.out, resume=a.resume, init_checkpoint=a.init, fresh=a.fresh, config_override=override or None)
     log.info("done: %s", r.get("checkpoint"))
     return 0
 

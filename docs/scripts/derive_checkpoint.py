@@ -16,10 +16,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("src")
     ap.add_argument("out")
-    ap.add_argument("--dense-slope-ridge", required=True, help="a number > 0, or 'none' (local-constant)")
+    ap.add_argument("--dense-slope-ridge", help="a number > 0, or 'none' (local-constant)")
+    ap.add_argument("--history-anchor-sigma", help="a number > 0 (share of the image width), or 'none' (as trained)")
     a = ap.parse_args()
-    ridge = None if a.dense_slope_ridge == "none" else float(a.dense_slope_ridge)
-    print(derive_checkpoint(a.src, a.out, dense_slope_ridge=ridge))
+    override = {k: None if v == "none" else float(v)
+                for k, v in (("dense_slope_ridge", a.dense_slope_ridge), ("history_anchor_sigma", a.history_anchor_sigma))
+                if v is not None}
+    if not override:
+        ap.error("nothing to change: give --dense-slope-ridge and/or --history-anchor-sigma")
+    print(derive_checkpoint(a.src, a.out, **override))
 
 
 if __name__ == "__main__":

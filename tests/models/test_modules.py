@@ -14,8 +14,8 @@ from models.scale_memory import (DRIFT_BOUND, N_SUPPORT, GlobalScaleMemory, cauc
                                  robust_scale_obs)
 from models.spatial import (DENSE_SIGMAS, DENSE_TAU, N_PROMPTS, N_SPARSE_PROMPTS, SPATIAL_BOUND, SpatialDecoder,
                             anchor_prompts, densify, rasterise)
-from models.temporal import (HISTORY_CLIP, TEMPORAL_BOUND, TemporalModule, align_history, depth_history_cue,
-                             pool_depth, warp)
+from models.temporal import (HISTORY_CLIP, TEMPORAL_BOUND, HistoryAnchors, TemporalModule, align_history,
+                             depth_history_cue, pool_depth, reanchor_history, warp)
 from ride.calibration import anchor_residuals as np_anchor_residuals
 from ride.calibration import robust_scale
 from ride.errors import ConfigError, InvalidInputError
@@ -573,6 +573,65 @@ class TestDepthHistoryCue:
         rho, omega = depth_history_cue(prev, x.flow.backward, x.flow.confidence, current)
         torch.testing.assert_close(out.q_tmp, rho * omega / TEMPORAL_BOUND)
         assert (omega > 0).any()
+
+    @staticmethod
+    def _anchors(uv, weights, h, w, Hf, Wf, sigma=0.04):
+        B, M = weights.shape
+        return HistoryAnchors(uv, weights, torch.zeros(B, M), torch.zeros(B, 1, h, w), (Hf, Wf), sigma)
+
+    def test_reanchor_removes_what_the_anchors_contradict(self):
+        # a stale history: ρ = 0.2 everywhere on the left half (ω = 1), 0.2 + a small ripple. Anchors
+        # on a dense grid over the left half, flat log P: there ρ is taken out to within the
+        # kernel's fade-out τ / (Σk + τ) and the ripple's local deviation; the right half (no
+        # anchors, > 5σ away) keeps its ρ; cells with ω = 0 stay 0
+        h, w, Hf, Wf = 12, 16, 96, 128
+        ripple = 0.01 * torch.sin(torch.arange(w, dtype=torch.float32)).view(1, 1, 1, w)
+        rho = (0.2 + ripple).expand(1, 1, h, w).clone()
+        omega = torch.ones(1, 1, h, w)
+        omega[..., 0, :] = 0.0
+        rho[..., 0, :] = 0.0
+        ys, xs = torch.meshgrid(torch.arange(2, 94, 4.0), torch.arange(2, 40, 4.0), indexing="ij")
+        uv = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)[None]
+        out = reanchor_history(rho, omega, self._anchors(uv, torch.ones(1, uv.shape[1]), h, w, Hf, Wf))
+        left, right = (..., slice(1, h), slice(0, 4)), (..., slice(1, h), slice(12, w))
+        assert out[left].abs().max() < 0.02
+        torch.testing.assert_close(out[right], rho[right], atol=1e-4, rtol=0)
+        assert torch.equal(out[..., 0, :], torch.zeros(1, 1, w))
+        # no anchor (weights 0), or anchors only where the history is not valid: ρ unchanged
+        torch.testing.assert_close(reanchor_history(rho, omega, self._anchors(uv, torch.zeros(1, uv.shape[1]),
+                                                                             h, w, Hf, Wf)), rho)
+        top = torch.tensor([[[float(x), 2.0] for x in range(2, 126, 8)]])
+        torch.testing.assert_close(reanchor_history(rho, omega, self._anchors(top, torch.ones(1, top.shape[1]),
+                                                                             h, w, Hf, Wf)), rho, atol=1e-3, rtol=0)
+
+    def test_reanchor_is_bounded_and_batched(self):
+        g = torch.Generator().manual_seed(3)
+        h, w, Hf, Wf = 8, 12, 64, 96
+        rho = (torch.rand(2, 1, h, w, generator=g) - 0.5)
+        omega = torch.rand(2, 1, h, w, generator=g)
+        uv = torch.rand(2, 30, 2, generator=g) * torch.tensor([Wf - 1.0, Hf - 1.0])
+        wts = torch.rand(2, 30, generator=g)
+        both = reanchor_history(rho, omega, self._anchors(uv, wts, h, w, Hf, Wf))
+        assert both.abs().max() <= HISTORY_CLIP
+        one = reanchor_history(rho[1:], omega[1:], self._anchors(uv[1:], wts[1:], h, w, Hf, Wf))
+        torch.testing.assert_close(both[1:], one)                  # samples do not see each other
+
+    def test_reanchored_step_changes_only_the_history_path(self):
+        # with history_anchor_sigma the first frame (no history yet) is the same; the second differs
+        torch.manual_seed(6)
+        plain = RideCalibrator().eval()
+        re = RideCalibrator(CalibratorConfig(history_anchor_sigma=0.04)).eval()
+        re.load_state_dict(plain.state_dict())
+        with torch.inference_mode():
+            o1, s1 = plain.step(_frame(0, flow=False), plain.init_state(2, H, W))
+            r1, t1 = re.step(_frame(0, flow=False), re.init_state(2, H, W))
+            assert torch.equal(o1.depth, r1.depth)
+            o2, _ = plain.step(_frame(1, flow=True), s1)
+            r2, _ = re.step(_frame(1, flow=True), t1)
+        assert torch.equal(o2.delta_sp, r2.delta_sp) and torch.equal(o2.alpha_global, r2.alpha_global)
+        assert not torch.equal(o2.delta_tmp, r2.delta_tmp)
+        with pytest.raises(ConfigError, match="history_anchor_sigma"):
+            CalibratorConfig(history_anchor_sigma=0.0)
 
     def test_missing_flow_keeps_global_memory(self, model):
         with torch.inference_mode():

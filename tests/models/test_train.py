@@ -248,6 +248,15 @@ def test_load_init_config_override_only_where_the_stage_trains_it(cfg, tmp_path)
         load_init(path, 3, config_override={"dense_slope_ridge": 0.01})   # Stage 2's decoder is frozen
     with pytest.raises(ConfigError, match="cannot be overridden"):
         load_init(path, 2, config_override={"hidden_channels": 8})
+    m3 = load_init(path, 3, config_override={"history_anchor_sigma": 0.1})   # Stage 3 trains the temporal module
+    assert m3.config.history_anchor_sigma == 0.1 and m3.config.dense_slope_ridge is None
+
+
+def test_train_cli_rejects_a_bad_override(tmp_path):
+    from models.train import main_train
+    with pytest.raises(ConfigError, match="--history-anchor-sigma: expected a number or 'none', got 'wide'"):
+        main_train(["--stage", "3", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
+                    "--history-anchor-sigma", "wide"])
 
 
 def test_derive_checkpoint_changes_only_the_config(cfg, tmp_path):
