@@ -1,0 +1,111 @@
+"""What the temporal correction δ_tmp does to each frame's accuracy: RIDE's full output against
+the same causal run with δ_tmp taken out (D · exp(−δ_tmp), state and α unchanged), per frame.
+
+    .venv/bin/python docs/scripts/temporal_lag.py ../shared/data/icl_livingroom1 --anchors rgbd --every 2 \
+        --json docs/results/temporal_lag_icl_rgbd.json
+    .venv/bin/python docs/scripts/temporal_lag.py runs/train_data24/seed_14 --map runs/train_data24/seed_14/map.ply \
+        --anchors reloc --json docs/results/temporal_lag_val14_reloc.json
+
+A diagnostic, not a method: it reads a route the shipped calibrator has already run and splits
+its error, so a choice made from it is a choice made on that route (docs/training.md uses it on
+a validation world; the ICL run explains a test result after the fact). Per frame: δ1 of the full
+output and without δ_tmp, the median of log(z_gt / D) (a bias of the output), the memory's gain
+K_t, the mean gate g_t and the mean |δ_tmp|.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.eval_method import STRIDE, RideMethod
+from models.train import load_checkpoint
+from ride.depth_eval import evaluate_depth, register_method
+from ride.ply import read_ply
+from ride.sequence import Sequence
+
+FASTDEPTH = "onnx:../shared/models/fastdepth/fastdepth_224.onnx"
+DEPTH_RANGE = (0.3, 20.0)   # the evaluation's valid reference depth (docs/depth_eval.md)
+
+
+class _Traced(RideMethod):
+    """RideMethod that keeps each frame's δ_tmp, gain and gate for the observer."""
+
+    def __init__(self, calibrator):
+        super().__init__(calibrator)
+        self.trace: dict[int, dict] = {}
+
+    def step(self, fi):
+        H, W = fi.image.shape[:2]
+        h, w = H // STRIDE * STRIDE, W // STRIDE * STRIDE
+        if self.state is None:
+            self.state = self.calibrator.init_state(1, h, w)
+        with torch.inference_mode():
+            out, self.state = self.calibrator.step(self._inputs(fi, h, w), self.state)
+        tmp = np.zeros((H, W), np.float32)
+        tmp[:h, :w] = out.delta_tmp[0, 0].numpy()
+        self.trace[fi.index] = {"gain": float(out.gain[0]), "gate": float(out.gate.mean()), "delta_tmp": tmp}
+        depth, valid = np.zeros((H, W), np.float32), np.zeros((H, W), bool)
+        depth[:h, :w] = out.depth[0, 0].numpy()
+        valid[:h, :w] = out.valid[0, 0].numpy()
+        return depth, valid
+
+
+def _delta1(d: np.ndarray, gt: np.ndarray) -> float:
+    q = np.maximum(d / gt, gt / d)
+    return float((q < 1.25).mean())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("seq")
+    ap.add_argument("--map", default=None, help="the 3DGS map (reloc mode)")
+    ap.add_argument("--anchors", default="rgbd", choices=["rgbd", "reloc"])
+    ap.add_argument("--checkpoint", default="models/checkpoints/ride_calibrator.pt")
+    ap.add_argument("--prior", default=FASTDEPTH)
+    ap.add_argument("--every", type=int, default=1)
+    ap.add_argument("--json", required=True)
+    a = ap.parse_args()
+    seq = Sequence(a.seq)
+    gmap = read_ply(a.map) if a.map else None
+    method = _Traced(load_checkpoint(a.checkpoint))
+    register_method("ride_traced", lambda: method, overwrite=True)
+    frames: list[dict] = []
+
+    def observe(e: dict) -> None:
+        if e["method"] != "ride_traced":
+            return
+        gt, d, t = e["depth_gt"], e["depth"], method.trace[e["index"]]
+        m = (gt > DEPTH_RANGE[0]) & (gt < DEPTH_RANGE[1]) & e["valid"]
+        if not m.any():
+            return
+        no_tmp = d[m] * np.exp(-t["delta_tmp"][m])
+        frames.append({"index": e["index"], "delta1": _delta1(d[m], gt[m]), "delta1_no_tmp": _delta1(no_tmp, gt[m]),
+                       "median_log_err": float(np.median(np.log(gt[m] / d[m]))),
+                       "median_log_err_no_tmp": float(np.median(np.log(gt[m] / no_tmp))),
+                       "gain": t["gain"], "gate": t["gate"], "abs_delta_tmp": float(np.abs(t["delta_tmp"][m]).mean())})
+
+    evaluate_depth(seq, prior_spec=a.prior, anchors=a.anchors, methods=["ride_traced"], gmap=gmap,
+                   frames=list(range(0, len(seq), a.every)), observer=observe)
+    d1 = np.array([f["delta1"] for f in frames])
+    d1n = np.array([f["delta1_no_tmp"] for f in frames])
+    out = {"sequence": a.seq, "anchors": a.anchors, "checkpoint": a.checkpoint, "prior": a.prior, "every": a.every,
+           "mean_delta1": float(d1.mean()), "mean_delta1_no_tmp": float(d1n.mean()),
+           "frames_tmp_hurts": int((d1 < d1n - 0.01).sum()), "frames_tmp_helps": int((d1 > d1n + 0.01).sum()),
+           "frames": frames}
+    Path(a.json).write_text(json.dumps(out, indent=1))
+    print(f"{a.seq} {a.anchors}: mean per-frame δ1 {out['mean_delta1']:.4f}, without δ_tmp {out['mean_delta1_no_tmp']:.4f}; "
+          f"δ_tmp costs > 1 pp on {out['frames_tmp_hurts']} frames, gains > 1 pp on {out['frames_tmp_helps']} "
+          f"of {len(frames)}")
+    for lo in range(0, len(frames), 10):
+        chunk = frames[lo:lo + 10]
+        print(f"  frames {chunk[0]['index']:3d}–{chunk[-1]['index']:3d}: δ1 {np.mean([f['delta1'] for f in chunk]):.3f}"
+              f" / without δ_tmp {np.mean([f['delta1_no_tmp'] for f in chunk]):.3f}, median log(z/D)"
+              f" {np.mean([f['median_log_err'] for f in chunk]):+.3f} / {np.mean([f['median_log_err_no_tmp'] for f in chunk]):+.3f},"
+              f" gate {np.mean([f['gate'] for f in chunk]):.2f}")
+
+
+if __name__ == "__main__":
+    main()
