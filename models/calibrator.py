@@ -65,12 +65,10 @@ class CalibratorConfig:
                 raise ConfigError(f"calibrator.{name} must be {n} ints >= 1, got {v!r}")
         if not self.mad_eps > 0:
             raise ConfigError(f"calibrator.mad_eps must be > 0, got {self.mad_eps}")
-        r = self.dense_slope_ridge
-        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not r > 0):
-            raise ConfigError(f"calibrator.dense_slope_ridge must be None or a number > 0, got {r!r}")
-        r = self.history_anchor_sigma
-        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not r > 0):
-            raise ConfigError(f"calibrator.history_anchor_sigma must be None or a number > 0, got {r!r}")
+        for name in ("dense_slope_ridge", "history_anchor_sigma"):   # None = off
+            r = getattr(self, name)
+            if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not r > 0):
+                raise ConfigError(f"calibrator.{name} must be None or a number > 0, got {r!r}")
 
 
 @dataclass(slots=True)

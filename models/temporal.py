@@ -134,10 +134,11 @@ def reanchor_history(rho: Tensor,      # [B, 1, h, w] ρ of ``depth_history_cue`
                      ) -> Tensor:
     """ρ with what the current anchors contradict taken out: ρ − Σk ρ(u_i) / (Σk + τ), the
     joint-bilateral kernel regression (``spatial.densify``, local-constant, one scale σ) of ρ
-    read at the anchors (bilinear, ω-normalised: B(ρω) / B(ω)), each weighted by w_i B(ω)(u_i). The current estimate log P + α + δ_sp fits
-    the anchors, so ρ at an anchor is the error of the carried depth there, and its smooth
-    interpolation is the stale part of the history: an error the memory would otherwise keep
-    pulling toward. Far from anchors (Σk w ω → 0) ρ is unchanged; clipped to ±HISTORY_CLIP."""
+    read at the anchors (bilinear, ω-normalised: B(ρω) / B(ω)), each weighted by w_i B(ω)(u_i).
+    The current estimate log P + α + δ_sp fits the anchors, so ρ at an anchor is the error of
+    the carried depth there, and its smooth interpolation is the stale part of the history: an
+    error the memory would otherwise keep pulling toward. Far from anchors (Σk w ω → 0) ρ is
+    unchanged; clipped to ±HISTORY_CLIP."""
     B, _, h, w = rho.shape
     H, W = anchors.image_hw
     # px → the normalised coordinate of the h×w cell grid (cell i's centre is (i + ½)·W/w − ½ px)
