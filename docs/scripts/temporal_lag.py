@@ -23,11 +23,11 @@ import torch
 from models.eval_method import STRIDE, RideMethod
 from models.train import load_checkpoint
 from ride.depth_eval import evaluate_depth, register_method
+from ride.metrics import delta1, scored_mask
 from ride.ply import read_ply
 from ride.sequence import Sequence
 
 FASTDEPTH = "onnx:../shared/models/fastdepth/fastdepth_224.onnx"
-DEPTH_RANGE = (0.3, 20.0)   # the evaluation's valid reference depth (docs/depth_eval.md)
 
 
 class _Traced(RideMethod):
@@ -53,11 +53,6 @@ class _Traced(RideMethod):
         return depth, valid
 
 
-def _delta1(d: np.ndarray, gt: np.ndarray) -> float:
-    q = np.maximum(d / gt, gt / d)
-    return float((q < 1.25).mean())
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("seq")
@@ -78,13 +73,13 @@ def main() -> None:
         if e["method"] != "ride_traced":
             return
         gt, d, t = e["depth_gt"], e["depth"], method.trace[e["index"]]
-        m = (gt > DEPTH_RANGE[0]) & (gt < DEPTH_RANGE[1]) & e["valid"]
+        m = scored_mask(e["valid"], gt)   # the evaluation's Ω_t
         if not m.any():
             return
-        no_tmp = d[m] * np.exp(-t["delta_tmp"][m])
-        frames.append({"index": e["index"], "delta1": _delta1(d[m], gt[m]), "delta1_no_tmp": _delta1(no_tmp, gt[m]),
+        no_tmp = d * np.exp(-t["delta_tmp"])
+        frames.append({"index": e["index"], "delta1": delta1(d, gt, m), "delta1_no_tmp": delta1(no_tmp, gt, m),
                        "median_log_err": float(np.median(np.log(gt[m] / d[m]))),
-                       "median_log_err_no_tmp": float(np.median(np.log(gt[m] / no_tmp))),
+                       "median_log_err_no_tmp": float(np.median(np.log(gt[m] / no_tmp[m]))),
                        "gain": t["gain"], "gate": t["gate"], "abs_delta_tmp": float(np.abs(t["delta_tmp"][m]).mean())})
 
     evaluate_depth(seq, prior_spec=a.prior, anchors=a.anchors, methods=["ride_traced"], gmap=gmap,
