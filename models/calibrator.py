@@ -52,6 +52,9 @@ class CalibratorConfig:
     # depth-history cue (models/temporal.py::reanchor_history): None = as the checkpoints before
     # 2026-12-18 were trained; σ > 0 (share of the image width) = ρ re-anchored at the current anchors
     history_anchor_sigma: float | None = None
+    # its dead zone τ (nepers): only the part of the anchors' contradiction beyond ±τ is taken out;
+    # 0 = all of it (as the re-anchored cue was first tried, stop 13)
+    history_anchor_deadzone: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("stem_channels", "reliability_hidden", "neighbours", "memory_hidden", "hidden_channels",
@@ -69,6 +72,9 @@ class CalibratorConfig:
             r = getattr(self, name)
             if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not r > 0):
                 raise ConfigError(f"calibrator.{name} must be None or a number > 0, got {r!r}")
+        t = self.history_anchor_deadzone
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 <= t < float("inf"):
+            raise ConfigError(f"calibrator.history_anchor_deadzone must be a number >= 0, got {t!r}")
 
 
 @dataclass(slots=True)
@@ -187,7 +193,8 @@ class RideCalibrator(nn.Module):
         if c.history_anchor_sigma is not None:
             hist_anchors = HistoryAnchors(x.uv, torch.where(res.valid, cw.weights, 0.0),
                                           torch.log(torch.where(res.valid, res.p, 1.0)),
-                                          F.adaptive_avg_pool2d(log_p, hw8), (H, W), c.history_anchor_sigma)
+                                          F.adaptive_avg_pool2d(log_p, hw8), (H, W), c.history_anchor_sigma,
+                                          float(c.history_anchor_deadzone))
         tmp = self.temporal(state.hidden, state.has_prev, state.depth_prev, current, x.flow, f2,
                             F.adaptive_avg_pool2d(log_prior, hw8), F.avg_pool2d(prompts, 2), upd.alpha_global,
                             F.avg_pool2d(q_sp, 2), (H, W), hist_anchors)                    # Eq. 13–14

@@ -126,6 +126,7 @@ class HistoryAnchors(NamedTuple):
     log_p_cells: Tensor   # [B, 1, h, w] log P area-averaged to the stride-8 grid
     image_hw: tuple[int, int]
     sigma: float          # σ_s of the kernel, share of the image width
+    deadzone: float = 0.0  # τ, nepers: only the part of the fit beyond ±τ is taken out
 
 
 def reanchor_history(rho: Tensor,      # [B, 1, h, w] ρ of ``depth_history_cue``
@@ -138,7 +139,11 @@ def reanchor_history(rho: Tensor,      # [B, 1, h, w] ρ of ``depth_history_cue`
     The current estimate log P + α + δ_sp fits the anchors, so ρ at an anchor is the error of
     the carried depth there, and its smooth interpolation is the stale part of the history: an
     error the memory would otherwise keep pulling toward. Far from anchors (Σk w ω → 0) ρ is
-    unchanged; clipped to ±HISTORY_CLIP."""
+    unchanged; clipped to ±HISTORY_CLIP.
+
+    With a dead zone τ > 0 the fit is soft-shrunk, sign(fit)·max(|fit| − τ, 0), before it is
+    taken out: a contradiction within the anchors' own noise (a few per cent) leaves the history
+    as it is, so it keeps smoothing there, and only a larger, stale error is removed."""
     B, _, h, w = rho.shape
     H, W = anchors.image_hw
     # px → the normalised coordinate of the h×w cell grid (cell i's centre is (i + ½)·W/w − ½ px)
@@ -151,6 +156,8 @@ def reanchor_history(rho: Tensor,      # [B, 1, h, w] ρ of ``depth_history_cue`
     rho_at = torch.where(om > 1e-3, at[:, 0] / om.clamp_min(1e-3), 0.0)        # normalised: ω-weighted ρ
     fit = densify(anchors.uv, rho_at, anchors.weights * om, anchors.log_p, anchors.log_p_cells,
                   anchors.image_hw, sigmas=(anchors.sigma,))[:, :1]
+    if anchors.deadzone > 0:
+        fit = torch.sign(fit) * (fit.abs() - anchors.deadzone).clamp_min(0.0)
     return torch.where(omega > 0, (rho - fit).clamp(-HISTORY_CLIP, HISTORY_CLIP), 0.0)
 
 

@@ -122,7 +122,8 @@ def _tuples(x):
 # Keys added to CalibratorConfig after checkpoints had been written without them, each with the
 # value that reproduces how those checkpoints compute (a checkpoint written since carries the key).
 CALIBRATOR_KEYS_ADDED = {"dense_slope_ridge": None,      # 2026-12-18: local-linear densified prompts
-                         "history_anchor_sigma": None}   # 2026-12-18: re-anchored depth-history cue
+                         "history_anchor_sigma": None,   # 2026-12-18: re-anchored depth-history cue
+                         "history_anchor_deadzone": 0.0}  # 2026-12-18: its dead zone
 
 
 def _with_added_keys(config: dict) -> dict:
@@ -215,7 +216,8 @@ def load_checkpoint(path: str | Path, *, return_dict: bool = False):
 # Config fields a stage may change when it starts from a checkpoint (no parameter shape depends on
 # them), with the first stage whose modules they change: a frozen module keeps its training's value.
 INIT_OVERRIDABLE = {"dense_slope_ridge": 2,      # densified prompts feed the spatial decoder (Stage 2)
-                    "history_anchor_sigma": 3}   # the depth-history cue feeds the temporal module (Stage 3)
+                    "history_anchor_sigma": 3,   # the depth-history cue feeds the temporal module (Stage 3)
+                    "history_anchor_deadzone": 3}
 
 
 def load_init(path: str | Path, stage: int, *, fresh: bool = False,
@@ -723,6 +725,9 @@ def main_train(argv: list[str] | None = None) -> int:
                    help="depth-history cue re-anchored at the current anchors with this kernel width (share "
                         "of the image width), or 'none'; with --init it overrides the checkpoint's value "
                         "for Stage 3")
+    p.add_argument("--history-anchor-deadzone", default=None, metavar="TAU",
+                   help="its dead zone in nepers: only the anchors' contradiction beyond ±TAU is taken out "
+                        "(default 0: all of it); with --init it overrides the checkpoint's value for Stage 3")
     p.add_argument("--tgm-corr", default=None, choices=list(TGM_CORRESPONDENCES),
                    help="L_TGM correspondences: the input flow (default) or the reference depth + poses")
     a = p.parse_args(argv)
@@ -738,14 +743,17 @@ def main_train(argv: list[str] | None = None) -> int:
     if a.prior_weights is not None:
         kw["priors"] = PriorMixConfig(weights=tuple(a.prior_weights), onnx_path=a.onnx_prior)
     override = {}
-    for flag, key in (("--dense-slope-ridge", "dense_slope_ridge"), ("--history-anchor-sigma", "history_anchor_sigma")):
+    for flag, key, none_ok in (("--dense-slope-ridge", "dense_slope_ridge", True),
+                               ("--history-anchor-sigma", "history_anchor_sigma", True),
+                               ("--history-anchor-deadzone", "history_anchor_deadzone", False)):
         v = getattr(a, key)
         if v is None:
             continue
         try:
-            override[key] = None if v == "none" else float(v)
+            override[key] = None if none_ok and v == "none" else float(v)
         except ValueError:
-            raise ConfigError(f"ride train {flag}: expected a number or 'none', got {v!r}") from None
+            want = "a number or 'none'" if none_ok else "a number"
+            raise ConfigError(f"ride train {flag}: expected {want}, got {v!r}") from None
     if override:
         kw["model"] = CalibratorConfig(**override)
     cfg = TrainConfig(**kw)

@@ -604,6 +604,28 @@ class TestDepthHistoryCue:
         torch.testing.assert_close(reanchor_history(rho, omega, self._anchors(top, torch.ones(1, top.shape[1]),
                                                                              h, w, Hf, Wf)), rho, atol=1e-3, rtol=0)
 
+    def test_reanchor_deadzone_keeps_small_contradictions(self):
+        # a dense anchor grid over the whole frame, flat log P, ρ uniform: the fit at a cell is ρ
+        # (to within the kernel's fade-out). With τ = 0.05 a stale ρ = 0.2 is taken down to τ, and a
+        # ρ = 0.03 inside the dead zone is left as it is; τ = 0 is the cue without a dead zone
+        h, w, Hf, Wf = 12, 16, 96, 128
+        omega = torch.ones(1, 1, h, w)
+        ys, xs = torch.meshgrid(torch.arange(2, 94, 4.0), torch.arange(2, 126, 4.0), indexing="ij")
+        uv = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)[None]
+        ones = torch.ones(1, uv.shape[1])
+
+        def run(rho_value, tau):
+            a = self._anchors(uv, ones, h, w, Hf, Wf)._replace(deadzone=tau)
+            return reanchor_history(torch.full((1, 1, h, w), rho_value), omega, a)
+
+        # atol 5e-3: the fade-out τ_k / (Σk + τ_k) of the fit reaches ~2 % of ρ at the frame's corners
+        torch.testing.assert_close(run(0.2, 0.05), torch.full((1, 1, h, w), 0.05), atol=5e-3, rtol=0)
+        torch.testing.assert_close(run(-0.2, 0.05), torch.full((1, 1, h, w), -0.05), atol=5e-3, rtol=0)
+        torch.testing.assert_close(run(0.03, 0.05), torch.full((1, 1, h, w), 0.03))
+        plain = self._anchors(uv, ones, h, w, Hf, Wf)
+        torch.testing.assert_close(run(0.2, 0.0), reanchor_history(torch.full((1, 1, h, w), 0.2), omega, plain))
+        assert run(0.2, 0.0).abs().max() < 5e-3
+
     def test_reanchor_is_bounded_and_batched(self):
         g = torch.Generator().manual_seed(3)
         h, w, Hf, Wf = 8, 12, 64, 96
@@ -632,6 +654,16 @@ class TestDepthHistoryCue:
         assert not torch.equal(o2.delta_tmp, r2.delta_tmp)
         with pytest.raises(ConfigError, match="history_anchor_sigma"):
             CalibratorConfig(history_anchor_sigma=0.0)
+        for bad in (-0.01, float("inf"), float("nan"), True, "0.03"):
+            with pytest.raises(ConfigError, match="history_anchor_deadzone must be a number >= 0"):
+                CalibratorConfig(history_anchor_sigma=0.1, history_anchor_deadzone=bad)
+        # a dead zone changes the second frame's δ_tmp again, and nothing else
+        dz = RideCalibrator(CalibratorConfig(history_anchor_sigma=0.04, history_anchor_deadzone=0.02)).eval()
+        dz.load_state_dict(plain.state_dict())
+        with torch.inference_mode():
+            _, u1 = dz.step(_frame(0, flow=False), dz.init_state(2, H, W))
+            d2, _ = dz.step(_frame(1, flow=True), u1)
+        assert torch.equal(d2.delta_sp, r2.delta_sp) and not torch.equal(d2.delta_tmp, r2.delta_tmp)
 
     def test_missing_flow_keeps_global_memory(self, model):
         with torch.inference_mode():

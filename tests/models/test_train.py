@@ -250,6 +250,8 @@ def test_load_init_config_override_only_where_the_stage_trains_it(cfg, tmp_path)
         load_init(path, 2, config_override={"hidden_channels": 8})
     m3 = load_init(path, 3, config_override={"history_anchor_sigma": 0.1})   # Stage 3 trains the temporal module
     assert m3.config.history_anchor_sigma == 0.1 and m3.config.dense_slope_ridge is None
+    m3 = load_init(path, 3, config_override={"history_anchor_sigma": 0.1, "history_anchor_deadzone": 0.03})
+    assert m3.config.history_anchor_deadzone == 0.03
 
 
 def test_train_cli_rejects_a_bad_override(tmp_path):
@@ -257,6 +259,9 @@ def test_train_cli_rejects_a_bad_override(tmp_path):
     with pytest.raises(ConfigError, match="--history-anchor-sigma: expected a number or 'none', got 'wide'"):
         main_train(["--stage", "3", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
                     "--history-anchor-sigma", "wide"])
+    with pytest.raises(ConfigError, match="--history-anchor-deadzone: expected a number, got 'none'"):
+        main_train(["--stage", "3", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
+                    "--history-anchor-deadzone", "none"])
 
 
 def test_derive_checkpoint_changes_only_the_config(cfg, tmp_path):
