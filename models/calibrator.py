@@ -53,7 +53,8 @@ class CalibratorConfig:
     # 2026-12-18 were trained; σ > 0 (share of the image width) = ρ re-anchored at the current anchors
     history_anchor_sigma: float | None = None
     # its dead zone τ (nepers): only the part of the anchors' contradiction beyond ±τ is taken out;
-    # 0 = all of it (as the re-anchored cue was first tried, stop 13)
+    # 0 = all of it (as the re-anchored cue was first tried, stop 13). Read only when σ is set: a
+    # Stage-3 `ride train --init CKPT --history-anchor-deadzone` takes σ from CKPT
     history_anchor_deadzone: float = 0.0
 
     def __post_init__(self) -> None:

@@ -142,8 +142,9 @@ def reanchor_history(rho: Tensor,      # [B, 1, h, w] ρ of ``depth_history_cue`
     unchanged; clipped to ±HISTORY_CLIP.
 
     With a dead zone τ > 0 the fit is soft-shrunk, sign(fit)·max(|fit| − τ, 0), before it is
-    taken out: a contradiction within the anchors' own noise (a few per cent) leaves the history
-    as it is, so it keeps smoothing there, and only a larger, stale error is removed."""
+    taken out: a contradiction within the current estimate's own misfit near anchors (a few per
+    cent) leaves the history as it is, so it keeps smoothing there, and only a larger, stale
+    error is removed."""
     B, _, h, w = rho.shape
     H, W = anchors.image_hw
     # px → the normalised coordinate of the h×w cell grid (cell i's centre is (i + ½)·W/w − ½ px)
