@@ -44,6 +44,7 @@ class RideMethod:
 
     def reset(self) -> None:
         self.state: CalibratorState | None = None
+        self.last_output = None   # the last step's CalibratorOutput (for diagnostics that trace a route)
         self.rng = np.random.default_rng(ABLATION_SEED)
         self.hidden_seen: list[tuple[torch.Tensor, torch.Tensor]] = []  # (hidden, depth_prev) after each frame
         self.flows_seen: list[FlowInputs] = []      # flows of the route so far (shuffled_flow)
@@ -89,6 +90,7 @@ class RideMethod:
             self.state = CalibratorState(s.alpha_global, s.initialised, s.g_prev, hidden, s.has_prev, depth_prev)
         with torch.inference_mode():
             out, self.state = self.calibrator.step(self._inputs(fi, h, w), self.state)
+        self.last_output = out
         if self.variant == "shuffled_history":
             self.hidden_seen.append((self.state.hidden, self.state.depth_prev))
         d = out.depth[0, 0]

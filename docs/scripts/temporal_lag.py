@@ -18,9 +18,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from models.eval_method import STRIDE, RideMethod
+from models.eval_method import RideMethod
 from models.train import load_checkpoint
 from ride.depth_eval import evaluate_depth, register_method
 from ride.metrics import delta1, scored_mask
@@ -38,18 +37,12 @@ class _Traced(RideMethod):
         self.trace: dict[int, dict] = {}
 
     def step(self, fi):
-        H, W = fi.image.shape[:2]
-        h, w = H // STRIDE * STRIDE, W // STRIDE * STRIDE
-        if self.state is None:
-            self.state = self.calibrator.init_state(1, h, w)
-        with torch.inference_mode():
-            out, self.state = self.calibrator.step(self._inputs(fi, h, w), self.state)
-        tmp = np.zeros((H, W), np.float32)
+        depth, valid = super().step(fi)
+        out = self.last_output
+        h, w = out.delta_tmp.shape[-2:]
+        tmp = np.zeros(depth.shape, np.float32)
         tmp[:h, :w] = out.delta_tmp[0, 0].numpy()
         self.trace[fi.index] = {"gain": float(out.gain[0]), "gate": float(out.gate.mean()), "delta_tmp": tmp}
-        depth, valid = np.zeros((H, W), np.float32), np.zeros((H, W), bool)
-        depth[:h, :w] = out.depth[0, 0].numpy()
-        valid[:h, :w] = out.valid[0, 0].numpy()
         return depth, valid
 
 
