@@ -5,6 +5,7 @@ the map prior on a synthetic frame and the simulated prior's error model."""
 import json
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 
@@ -620,3 +621,105 @@ class TestFlipSpec:
                         state_outputs=["cache_out"])
         with pytest.raises(ConfigError, match="stateful"):
             make_prior(f"onnx:{p}#flip")
+
+
+# ---------------------------------------------------------------- #multiscale
+
+def reshape_graph(size=16, flat=False):
+    """A fixed-size graph as exporters write one: channel mean + 0.25, then a Reshape whose shape
+    constant holds the export size ([1, h, w, 1], or [1, h·w] when ``flat``), then NHWC → NCHW."""
+    shape = [1, size * size] if flat else [1, size, size, 1]
+    nodes = [helper.make_node("ReduceMean", ["x"], ["m"], axes=[1], keepdims=1),
+             helper.make_node("Add", ["m", "off"], ["a"]),
+             helper.make_node("Reshape", ["a", "shape"], ["r"])]
+    if flat:
+        out = helper.make_tensor_value_info("r", TensorProto.FLOAT, shape)
+    else:
+        nodes.append(helper.make_node("Transpose", ["r"], ["y"], perm=[0, 3, 1, 2]))
+        out = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 1, size, size])
+    return helper.make_graph(
+        nodes, "reshape", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, size, size])], [out],
+        [helper.make_tensor("off", TensorProto.FLOAT, [], [0.25]),
+         helper.make_tensor("shape", TensorProto.INT64, [len(shape)], shape)])
+
+
+def channel_mean_inverse(img: np.ndarray, h: int, w: int) -> np.ndarray:
+    """What reshape_graph returns for ``img`` at network size (h, w): inverse depth."""
+    x = cv2.resize(img.astype(np.float32) / 255.0, (w, h), interpolation=cv2.INTER_LINEAR)
+    return x.mean(axis=2) + 0.25
+
+
+class TestMultiscale:
+    def test_mean_over_sizes_at_image_resolution(self, tmp_path):
+        # #multiscale = the mean over the sizes of each size's inverse depth upsampled to the
+        # image (pixel centres); the fixed-size graph is rebound to 8 × 12 for the second one.
+        # Tolerance 1e-5: float32 rounding of the same resizes.
+        p = write_model(tmp_path, reshape_graph(), multiscale_sizes=[[8, 12]])
+        img = gradient_image(24, 40)
+        plain = make_prior(f"onnx:{p}").run(img, None)[0].raw
+        ms = make_prior(f"onnx:{p}#multiscale")
+        assert ms.name == "onnx:tiny#multiscale"
+        got = ms.run(img, None)[0].raw
+        up = [cv2.resize(channel_mean_inverse(img, h, w), (40, 24), interpolation=cv2.INTER_LINEAR)
+              for h, w in ((16, 16), (8, 12))]
+        np.testing.assert_allclose(plain, up[0], rtol=1e-5)
+        np.testing.assert_allclose(got, 0.5 * (up[0] + up[1]), rtol=1e-5)
+        assert np.abs(up[0] - up[1]).max() > 1e-3           # the two sizes do differ
+
+    def test_flip_and_multiscale_combine(self, tmp_path):
+        p = write_model(tmp_path, reshape_graph(), multiscale_sizes=[[8, 12]])
+        img = gradient_image(24, 40)
+        both = make_prior(f"onnx:{p}#flip,multiscale")
+        assert both.name == "onnx:tiny#flip,multiscale"
+        # a pointwise graph is mirror-invariant, so adding the flip changes nothing
+        np.testing.assert_allclose(both.run(img, None)[0].raw, make_prior(f"onnx:{p}#multiscale").run(img, None)[0].raw,
+                                   rtol=1e-6)
+
+    def test_a_graph_that_cannot_be_rebound_is_named(self, tmp_path):
+        p = write_model(tmp_path, reshape_graph(flat=True), output_name="r", multiscale_sizes=[[8, 12]])
+        make_prior(f"onnx:{p}")                               # fine at its own size
+        with pytest.raises(ConfigError, match=r"multiscale size \[8, 12\]|rebound to \[8, 12\]"):
+            make_prior(f"onnx:{p}#multiscale")
+
+    def test_needs_sizes_in_the_sidecar(self, tmp_path):
+        p = write_model(tmp_path, reshape_graph())
+        with pytest.raises(ConfigError, match="#multiscale needs 'multiscale_sizes'"):
+            make_prior(f"onnx:{p}#multiscale")
+        with pytest.raises(ConfigError, match="unknown flag 'multscale'.*did you mean 'multiscale'"):
+            make_prior(f"onnx:{p}#multscale")
+
+    @pytest.mark.parametrize("over, match", [
+        (dict(multiscale_sizes=[16, 16]), "list of \\[h, w\\] pairs"),
+        (dict(multiscale_sizes=[[16, 16]]), "repeats a size"),
+        (dict(multiscale_sizes=[[8, 12], [8, 12]]), "repeats a size"),
+        (dict(multiscale_sizes=[[0, 12]]), "'multiscale_sizes'"),
+        (dict(input_size="dynamic", multiple_of=14, multiscale_sizes=[[28, 30]]), "multiple of 'multiple_of'"),
+        (dict(multiscale_sizes=[[8, 12]], state_inputs=[{"name": "c", "shape": [1, 4]}], state_outputs=["d"]),
+         "stateful"),
+    ])
+    def test_bad_sizes_name_the_key(self, over, match):
+        with pytest.raises(ConfigError, match=match):
+            parse_sidecar(sidecar_dict(**over), "probe.json")
+
+    def test_fastdepth_rebound_to_its_own_size_is_the_same_graph(self, icl):
+        # rebinding changes only shapes: at the export size the graph computes exactly what the
+        # file does (tolerance 0: the same kernels on the same tensors)
+        import onnxruntime as ort
+        from ride.prior.onnx_prior import QDQ_FUSION_OPTIMIZERS, rebind_input_size
+        fd = make_prior(f"onnx:{shared_path(*FASTDEPTH)}", intra_op_threads=2)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 2
+        sess = ort.InferenceSession(rebind_input_size(fd.model_path, fd.sidecar, (224, 224)), opts,
+                                    providers=["CPUExecutionProvider"], disabled_optimizers=list(QDQ_FUSION_OPTIMIZERS))
+        x = fd.preprocess(icl[0][0])
+        np.testing.assert_array_equal(sess.run(None, {"image": x})[0], fd._session.run(None, {"image": x})[0])
+
+    def test_fastdepth_multiscale_on_icl(self, icl):
+        # the packaged sidecar adds 256 × 320 (chosen on the validation worlds, docs/prior.md);
+        # the bound is the plain prior's (test_flip_is_the_mean_of_the_frame_and_its_mirror)
+        ms = make_prior(f"onnx:{shared_path(*FASTDEPTH)}#multiscale", intra_op_threads=2)
+        assert ms.sidecar.multiscale_sizes == ((256, 320),) and ms._extra[0][1] is not ms._session
+        img, gt, _ = icl[3]
+        out = ms.run(img, None)[0]
+        assert out.raw.shape == gt.shape and np.isfinite(out.prior).all()
+        assert scaled_absrel(out.prior, gt, np.ones_like(gt, bool))[0] < 0.25

@@ -1,10 +1,13 @@
-"""Time per frame of the FastDepth prior, plain and with test-time flip, interleaved in one process
-(docs/prior.md, "Test-time flip, measured").
+"""Time per frame of the FastDepth prior, plain and with its test-time augmentations (flip,
+multiscale), interleaved in one process (docs/prior.md, "Test-time flip, measured" and
+"Multiscale, measured").
 
-    .venv/bin/python docs/scripts/prior_flip_time.py [--frames 40] [--threads 2] [--json PATH]
+    .venv/bin/python docs/scripts/prior_flip_time.py [--frames 40] [--threads 2] \
+        [--variants plain,flip,multiscale,flip+multiscale] [--json PATH]
 
-ICL living room 1 at 640×480, each frame run plain and flipped in turn after 3 warm-up frames;
-medians and p95 of `PriorBackend.run` (network, resize, Eq. 3), and the ratio of the medians.
+ICL living room 1 at 640×480, each frame run by every variant in turn after 3 warm-up frames;
+medians and p95 of `PriorBackend.run` (network, resize, Eq. 3), and each variant's ratio of
+medians against the first (default: plain and flip, the stop-12 measurement).
 """
 
 import argparse
@@ -26,11 +29,14 @@ def main() -> None:
     ap.add_argument("--seq", default="../shared/data/icl_livingroom1")
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--variants", default="plain,flip",
+                    help="comma-separated: plain, or the spec flags joined by '+' (flip+multiscale)")
     ap.add_argument("--json")
     a = ap.parse_args()
     seq = Sequence(a.seq)
-    priors = {"plain": make_prior(FD, intra_op_threads=a.threads),
-              "flip": make_prior(FD + "#flip", intra_op_threads=a.threads)}
+    variants = a.variants.split(",")
+    priors = {v: make_prior(FD if v == "plain" else FD + "#" + v.replace("+", ","), intra_op_threads=a.threads)
+              for v in variants}
     idx = np.linspace(0, len(seq) - 1, a.frames + 3).astype(int)
     times = {k: [] for k in priors}
     for n, i in enumerate(idx):
@@ -41,7 +47,11 @@ def main() -> None:
             if n >= 3:
                 times[k].append(1e3 * (time.perf_counter() - t0))
     out = {k: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))} for k, v in times.items()}
-    out["ratio_median"] = out["flip"]["median_ms"] / out["plain"]["median_ms"]
+    base = out[variants[0]]["median_ms"]
+    if variants == ["plain", "flip"]:
+        out["ratio_median"] = out["flip"]["median_ms"] / base     # the stop-12 file's key
+    else:
+        out["ratio_median"] = {v: out[v]["median_ms"] / base for v in variants[1:]}
     out["machine"] = {"cpu": platform.processor() or platform.machine(), "threads": a.threads, "frames": a.frames}
     print(json.dumps(out, indent=1))
     if a.json:

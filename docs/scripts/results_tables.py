@@ -107,6 +107,13 @@ def bars(name: str, mode: str, m: dict) -> list[str]:
     return out
 
 
+# FastDepth's test-time augmentations (docs/prior.md): the file key results_clean.sh writes with
+# FDKEY, the table, and how its title, its bar lines and its heading name it
+TTA = [("fastdepthflip", "Table 5", "FastDepth with test-time flip", "flip", "the test-time flip"),
+       ("fastdepthms", "Table 6", "FastDepth multiscale", "multiscale", "multiscale FastDepth"),
+       ("fastdepthflipms", "Table 7", "FastDepth with flip and multiscale", "flip + multiscale", "flip and multiscale")]
+
+
 def main() -> None:
     root = Path(sys.argv[1] if len(sys.argv) > 1 else "docs/results")
     checks, outage_checks = [], []
@@ -144,14 +151,17 @@ def main() -> None:
         ok = lambda c: "✓" if c else "✗"
         print(f"Absolute bar with this prior: RIDE δ1 {r['delta1']:.4f} ({ok(r['delta1'] >= 0.93)} ≥ 0.93), "
               f"AbsRel {r['abs_rel']:.4f} ({ok(r['abs_rel'] <= 0.09)} ≤ 0.09)\n")
-    flip_checks = []
-    if load(root, "icl", "fastdepthflip", "reloc", "clean") is not None:
+    tta_checks = {}
+    for key, table, what, short, said in TTA:
+        if load(root, "icl", key, "reloc", "clean") is None:
+            continue
+        tta_checks[key] = []
         for mode in ("rgbd", "reloc"):
-            print(f"\n### Table 5 — {mode} anchors, FastDepth with test-time flip, uninterrupted routes\n")
-            for title, d in runs(root, mode, "clean", "fastdepthflip"):
+            print(f"\n### {table} — {mode} anchors, {what}, uninterrupted routes\n")
+            for title, d in runs(root, mode, "clean", key):
                 print_table(f"**{title}** ({d['config']['n_frames']} frames)", CLEAN_HEAD,
                             lambda n: clean_row(label(n), d["methods"][n]), d["methods"])
-                flip_checks += bars(title, mode, d["methods"])
+                tta_checks[key] += bars(title, mode, d["methods"])
     print("\n### Bars\n")
     print("Accuracy (Table 1, uninterrupted routes):\n")
     print("\n".join(checks))
@@ -160,12 +170,13 @@ def main() -> None:
         r = icl["methods"]["ride"]
         print(f"- icl_livingroom1 reloc: RIDE δ1 {r['delta1']:.4f} ({'✓' if r['delta1'] >= 0.93 else '✗'} ≥ 0.93), "
               f"AbsRel {r['abs_rel']:.4f} ({'✓' if r['abs_rel'] <= 0.09 else '✗'} ≤ 0.09)")
-    flip = load(root, "icl", "fastdepthflip", "reloc", "clean")
-    if flip is not None:
-        r = flip["methods"]["ride"]
-        print("\nAccuracy with the test-time flip (Table 5):\n")
-        print("\n".join(flip_checks))
-        print(f"- icl_livingroom1 reloc, flip: RIDE δ1 {r['delta1']:.4f} ({'✓' if r['delta1'] >= 0.93 else '✗'} ≥ 0.93), "
+    for key, table, what, short, said in TTA:
+        if key not in tta_checks:
+            continue
+        r = load(root, "icl", key, "reloc", "clean")["methods"]["ride"]
+        print(f"\nAccuracy with {said} ({table}):\n")
+        print("\n".join(tta_checks[key]))
+        print(f"- icl_livingroom1 reloc, {short}: RIDE δ1 {r['delta1']:.4f} ({'✓' if r['delta1'] >= 0.93 else '✗'} ≥ 0.93), "
               f"AbsRel {r['abs_rel']:.4f} ({'✓' if r['abs_rel'] <= 0.09 else '✗'} ≤ 0.09)")
     print("\nOutage (Table 1b):\n")
     print("\n".join(outage_checks))

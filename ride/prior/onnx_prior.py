@@ -27,6 +27,14 @@ network resolution (a pixel valid in only one of them takes that one). Twice the
 With FastDepth on the validation worlds it lowers the uniform-median AbsRel by 2–6 % on three
 of four worlds (2 % higher on the fourth) and RIDE's TGE by 11–17 % on all (docs/prior.md).
 A stateful model cannot be flipped (its caches would mix two views).
+
+Multiscale (``onnx:PATH#multiscale``, or ``OnnxPriorConfig(multiscale=True)``): the network also
+runs at each of the sidecar's ``multiscale_sizes`` and R_t is the mean inverse depth over the
+sizes, each upsampled to the image first (a pixel takes the sizes valid there). A fully
+convolutional graph exported at one size is rebound to the others (``rebind_input_size``),
+checked by one run at start-up. FastDepth's sidecar adds 256 × 320, the frame's own aspect
+ratio, which the 224 × 224 input squashes (docs/prior.md, "Multiscale, measured"). Combines with
+the flip (``#flip,multiscale``); a stateful model cannot take it.
 """
 
 from __future__ import annotations
@@ -55,7 +63,7 @@ OUTPUTS = ("depth", "inverse_depth", "disparity")
 STATE_DTYPES = ("float32", "float16", "int64", "int32")
 _REQUIRED = ("format_version", "input_name", "output_name", "input_size", "layout", "mean", "std", "output")
 _OPTIONAL = ("multiple_of", "long_side", "batch_dims", "state_inputs", "state_outputs", "sha256",
-             "description", "provenance")
+             "multiscale_sizes", "description", "provenance")
 _STATE_KEYS = ("name", "shape", "dtype")
 _VALID_WEIGHT_MIN = 0.5  # upsampling: a pixel is valid where ≥ half its bilinear weight is valid
 # the onnxruntime graph transformer that fuses QDQ pairs into (saturating) integer kernels
@@ -68,6 +76,7 @@ class OnnxPriorConfig:
     intra_op_threads: int = 0                                # 0 = onnxruntime's default
     exact_qdq: bool = True   # quantized graphs in float on dequantized tensors (module docstring)
     flip_average: bool = False  # test-time flip: mean inverse depth of the frame and its mirror
+    multiscale: bool = False    # also run at the sidecar's multiscale_sizes and average (module docstring)
 
     def __post_init__(self) -> None:
         if isinstance(self.providers, str) or not self.providers or \
@@ -75,7 +84,7 @@ class OnnxPriorConfig:
             raise ConfigError(f"prior.providers must be a non-empty sequence of provider names, got {self.providers!r}")
         if not isinstance(self.intra_op_threads, int) or self.intra_op_threads < 0:
             raise ConfigError(f"prior.intra_op_threads must be an int ≥ 0, got {self.intra_op_threads!r}")
-        for name in ("exact_qdq", "flip_average"):
+        for name in ("exact_qdq", "flip_average", "multiscale"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"prior.{name} must be a bool, got {getattr(self, name)!r}")
 
@@ -105,6 +114,7 @@ class Sidecar:
     output: str = "inverse_depth"
     batch_dims: int = 1                  # leading singleton dims before C,H,W (2 for [1, T=1, 3, h, w])
     state: tuple[StateSpec, ...] = ()
+    multiscale_sizes: tuple[tuple[int, int], ...] = ()  # extra (h, w) network sizes for #multiscale
     sha256: str | None = None
     source: str = ""                     # where the sidecar was read from
     description: str = field(default="", compare=False)
@@ -182,6 +192,9 @@ def parse_sidecar(d: Any, source: str = "<dict>") -> Sidecar:
     else:
         raise _fail(source, f"'input_size' must be [h, w] or \"dynamic\", got {size!r}")
     states = _parse_state(d, source)
+    extra = _parse_sizes(source, d.get("multiscale_sizes", []), input_size, _pos_int(source, "multiple_of", d.get("multiple_of", 1)))
+    if extra and states:
+        raise _fail(source, "'multiscale_sizes' is not defined for a stateful model (its caches are for one size)")
     sha = d.get("sha256")
     if sha is not None and not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
         raise _fail(source, f"'sha256' must be 64 lowercase hex digits, got {sha!r}")
@@ -199,7 +212,21 @@ def parse_sidecar(d: Any, source: str = "<dict>") -> Sidecar:
         std=_triple(source, "std", d["std"], positive=True),
         output=_choice(source, "output", d["output"], OUTPUTS),
         batch_dims=_pos_int(source, "batch_dims", d.get("batch_dims", 1)),
-        state=states, sha256=sha, source=source, description=d.get("description", ""))
+        state=states, multiscale_sizes=extra, sha256=sha, source=source, description=d.get("description", ""))
+
+
+def _parse_sizes(source: str, v: Any, base: tuple[int, int] | None, multiple_of: int) -> tuple[tuple[int, int], ...]:
+    """'multiscale_sizes': a list of distinct [h, w] pairs, none equal to input_size; for a
+    dynamic model each side a multiple of 'multiple_of'."""
+    if not isinstance(v, list) or not all(isinstance(x, list) and len(x) == 2 for x in v):
+        raise _fail(source, f"'multiscale_sizes' must be a list of [h, w] pairs, got {v!r}")
+    sizes = tuple((_pos_int(source, "multiscale_sizes", h), _pos_int(source, "multiscale_sizes", w)) for h, w in v)
+    if len(set(sizes)) != len(sizes) or (base is not None and base in sizes):
+        raise _fail(source, f"'multiscale_sizes' {[list(x) for x in sizes]} repeats a size (or 'input_size' {base})")
+    if base is None and any(h % multiple_of or w % multiple_of for h, w in sizes):
+        raise _fail(source, f"'multiscale_sizes' {[list(x) for x in sizes]}: each side must be a multiple of "
+                            f"'multiple_of' ({multiple_of})")
+    return sizes
 
 
 def _parse_state(d: dict, source: str) -> tuple[StateSpec, ...]:
@@ -287,19 +314,27 @@ class OnnxPrior:
         if self.sidecar.sha256 is not None and file_sha256(self.model_path) != self.sidecar.sha256:
             raise ConfigError(f"sidecar {side_path} is for a different model (sha256 {self.sidecar.sha256[:12]}…), "
                               f"not {self.model_path}")
-        self.name = f"onnx:{self.model_path.stem}" + ("#flip" if self.config.flip_average else "")
+        flags = [f for f, on in (("flip", self.config.flip_average), ("multiscale", self.config.multiscale)) if on]
+        self.name = f"onnx:{self.model_path.stem}" + (f"#{','.join(flags)}" if flags else "")
         if self.config.flip_average and self.sidecar.state:
             raise ConfigError(f"prior {self.name}: test-time flip is not defined for a stateful model "
                               f"(sidecar {side_path} declares state tensors)")
-        self._session = self._open_session()
+        if self.config.multiscale and not self.sidecar.multiscale_sizes:
+            raise ConfigError(f"prior {self.name}: #multiscale needs 'multiscale_sizes' in sidecar {side_path}")
+        self._session = self._open_session(str(self.model_path))
         self._check_io()
+        # (size, session) of the extra #multiscale runs; a fixed-size graph is rebound to each size
+        self._extra: list[tuple[tuple[int, int], Any]] = []
+        if self.config.multiscale:
+            self._extra = [(size, self._session if self.sidecar.input_size is None else self._rebound_session(size))
+                           for size in self.sidecar.multiscale_sizes]
         self._mean = np.asarray(self.sidecar.mean, np.float32)
         self._inv_std = 1.0 / np.asarray(self.sidecar.std, np.float32)
         self._fetch = [self.sidecar.output_name] + [s.output for s in self.sidecar.state]
         log.info("prior %s: %s via %s, sidecar %s", self.name, self.model_path,
                  self._session.get_providers(), side_path)
 
-    def _open_session(self):
+    def _open_session(self, model: str | bytes):
         try:
             import onnxruntime as ort
         except ImportError as e:
@@ -312,7 +347,7 @@ class OnnxPrior:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = self.config.intra_op_threads
         try:
-            sess = ort.InferenceSession(str(self.model_path), sess_options=opts, providers=list(self.config.providers),
+            sess = ort.InferenceSession(model, sess_options=opts, providers=list(self.config.providers),
                                         disabled_optimizers=list(QDQ_FUSION_OPTIMIZERS) if self.config.exact_qdq else None)
         except Exception as e:  # onnxruntime raises its own pybind exception types
             raise ModelUnavailableError(f"prior model {self.model_path} cannot be loaded by onnxruntime: {e}") from None
@@ -346,6 +381,31 @@ class OnnxPrior:
             if len(shape) != len(s.shape) or any(isinstance(a, int) and a != b for a, b in zip(shape, s.shape)):
                 raise ConfigError(f"sidecar {sc.source}: state {s.input!r} declared {list(s.shape)}, model has {shape}")
 
+    def _rebound_session(self, size: tuple[int, int]):
+        """A session of the fixed-size graph rebound to the network size ``size`` (h, w), checked
+        by one run on zeros: its output must scale with the input as the original's does."""
+        model = rebind_input_size(self.model_path, self.sidecar, size)
+        sess = self._open_session(model)
+        shapes = []
+        for s, hw in ((self._session, self.sidecar.input_size), (sess, size)):
+            x = np.zeros(self._input_shape(hw), np.float32)
+            try:
+                shapes.append(np.squeeze(s.run([self.sidecar.output_name], {self.sidecar.input_name: x})[0]).shape)
+            except Exception as e:  # onnxruntime's own exception types
+                raise ConfigError(f"prior {self.name}: {self.model_path} cannot run at multiscale size "
+                                  f"{list(size)} (sidecar {self.sidecar.source}): {e}") from None
+        (h0, w0), (h, w) = self.sidecar.input_size, size
+        expect = (round(shapes[0][0] * h / h0), round(shapes[0][1] * w / w0)) if len(shapes[0]) == 2 else None
+        if len(shapes[1]) != 2 or shapes[1] != expect:
+            raise ConfigError(f"prior {self.name}: {self.model_path} rebound to {list(size)} gives output shape "
+                              f"{list(shapes[1])}, expected {list(expect or ())} (the graph has a size that "
+                              f"cannot be rebound; sidecar {self.sidecar.source}, 'multiscale_sizes')")
+        return sess
+
+    def _input_shape(self, hw: tuple[int, int]) -> tuple[int, ...]:
+        chw = (3, *hw) if self.sidecar.layout == "nchw" else (*hw, 3)
+        return (1,) * self.sidecar.batch_dims + chw
+
     @property
     def stateful(self) -> bool:
         return bool(self.sidecar.state)
@@ -356,10 +416,11 @@ class OnnxPrior:
             return None
         return PriorState({s.input: np.zeros(s.shape, s.dtype) for s in self.sidecar.state})
 
-    def preprocess(self, image: np.ndarray) -> np.ndarray:
-        """uint8 [H, W, 3] → the network input tensor (float32, sidecar layout and size)."""
+    def preprocess(self, image: np.ndarray, size: tuple[int, int] | None = None) -> np.ndarray:
+        """uint8 [H, W, 3] → the network input tensor (float32, sidecar layout; the sidecar's size,
+        or ``size`` (h, w))."""
         sc = self.sidecar
-        h, w = sc.net_size(*image.shape[:2])
+        h, w = size or sc.net_size(*image.shape[:2])
         x = image.astype(np.float32) * np.float32(1.0 / 255.0)
         if (h, w) != image.shape[:2]:
             x = cv2.resize(x, (w, h), interpolation=cv2.INTER_LINEAR)
@@ -395,17 +456,19 @@ class OnnxPrior:
         if state is not None:
             feeds.update(state.tensors)
         outs = self._session.run(self._fetch, feeds)
-        inv, good = self._inverse(outs[0])
-        if self.config.flip_average:
-            x = feeds[self.sidecar.input_name]
-            mirrored = np.ascontiguousarray(x[..., ::-1] if self.sidecar.layout == "nchw" else x[..., ::-1, :])
-            inv_m, good_m = self._inverse(self._session.run([self.sidecar.output_name],
-                                                            {self.sidecar.input_name: mirrored})[0])
-            inv_m, good_m = inv_m[:, ::-1], good_m[:, ::-1]
-            both = good & good_m
-            inv = np.where(both, 0.5 * (inv + inv_m), np.where(good, inv, inv_m))
-            good = good | good_m
-        raw, _ = upsample_bilinear(inv, good, H, W)
+        inv, good = self._flip_mean(self._session, feeds[self.sidecar.input_name], *self._inverse(outs[0]))
+        raw, ok = upsample_bilinear(inv, good, H, W)
+        if self._extra:
+            # #multiscale: the mean inverse depth over the sizes at the image resolution, each
+            # pixel over the sizes valid there
+            total, count = raw.astype(np.float64), ok.astype(np.float64)
+            for size, sess in self._extra:
+                x = self.preprocess(image, size)
+                out = sess.run([self.sidecar.output_name], {self.sidecar.input_name: x})[0]
+                r, v = upsample_bilinear(*self._flip_mean(sess, x, *self._inverse(out)), H, W)
+                total += r
+                count += v
+            raw = np.where(count > 0, total / np.maximum(count, 1.0), 0.0).astype(np.float32)
         new_state = None
         if self.stateful:
             new_state = PriorState({})
@@ -416,6 +479,17 @@ class OnnxPrior:
                                       f"{list(a.shape)}, declared {list(s.shape)}")
                 new_state.tensors[s.input] = a.astype(s.dtype, copy=False)
         return make_output(raw), new_state
+
+    def _flip_mean(self, sess, x: np.ndarray, inv: np.ndarray, good: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """With the test-time flip, (inv, good) of input ``x`` averaged with its mirror's run
+        (un-mirrored; a pixel valid in only one of them takes that one); otherwise unchanged."""
+        if not self.config.flip_average:
+            return inv, good
+        mirrored = np.ascontiguousarray(x[..., ::-1] if self.sidecar.layout == "nchw" else x[..., ::-1, :])
+        inv_m, good_m = self._inverse(sess.run([self.sidecar.output_name], {self.sidecar.input_name: mirrored})[0])
+        inv_m, good_m = inv_m[:, ::-1], good_m[:, ::-1]
+        both = good & good_m
+        return np.where(both, 0.5 * (inv + inv_m), np.where(good, inv, inv_m)), good | good_m
 
     def _inverse(self, net: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The network output → (relative inverse depth [h, w] float64, valid mask)."""
@@ -432,11 +506,48 @@ class OnnxPrior:
         return inv, good
 
 
-SPEC_FLAGS = ("flip",)   # onnx:PATH#flip
+SPEC_FLAGS = ("flip", "multiscale")   # onnx:PATH#flip, onnx:PATH#multiscale, onnx:PATH#flip,multiscale
+
+
+def rebind_input_size(model_path: Path, sidecar: Sidecar, size: tuple[int, int]) -> bytes:
+    """The serialized graph of a fixed-size model with its image input set to ``size`` (h, w).
+
+    A fully convolutional network exported at one size keeps that size in its input type and in
+    the shape constants of its Reshape nodes (FastDepth's output Reshape to [1, 224, 224, 1]).
+    Each Reshape shape constant holding the old (h, w) as two consecutive entries gets the new
+    one; output and intermediate shapes are dropped for onnxruntime to infer. Whether that was
+    all the graph needed is checked by the caller with one run (``OnnxPrior._rebound_session``)."""
+    try:
+        import onnx
+        from onnx import numpy_helper
+    except ImportError as e:
+        raise ModelUnavailableError(f"the onnx package is needed to rebind {model_path} for #multiscale ({e})") from None
+    m = onnx.load(str(model_path))
+    inp = next(i for i in m.graph.input if i.name == sidecar.input_name)
+    dims = inp.type.tensor_type.shape.dim
+    hi, wi = (-2, -1) if sidecar.layout == "nchw" else (-3, -2)
+    h0, w0 = dims[hi].dim_value, dims[wi].dim_value
+    dims[hi].dim_value, dims[wi].dim_value = size
+    inits = {t.name: t for t in m.graph.initializer}
+    for node in m.graph.node:
+        if node.op_type != "Reshape" or len(node.input) < 2 or node.input[1] not in inits:
+            continue
+        t = inits[node.input[1]]
+        a = numpy_helper.to_array(t).copy()
+        hits = [k for k in range(a.size - 1) if a[k] == h0 and a[k + 1] == w0]
+        for k in hits:
+            a[k], a[k + 1] = size
+        if hits:
+            t.CopyFrom(numpy_helper.from_array(a, t.name))
+    for o in m.graph.output:
+        o.type.tensor_type.ClearField("shape")
+    del m.graph.value_info[:]
+    return m.SerializeToString()
 
 
 def from_spec(arg: str | None, **ctx: Any) -> OnnxPrior:
-    """``onnx:PATH`` or ``onnx:PATH#flip`` (test-time flip), with options ``providers``,
+    """``onnx:PATH``, with flags after ``#``: ``flip`` (test-time flip), ``multiscale`` (the
+    sidecar's extra sizes), or both (``#flip,multiscale``); options ``providers``,
     ``intra_op_threads``, ``sidecar`` or ``config``."""
     check_options("onnx", ctx, ("providers", "intra_op_threads", "sidecar", "config"))
     flags: set[str] = set()
@@ -464,4 +575,6 @@ def from_spec(arg: str | None, **ctx: Any) -> OnnxPrior:
         config = OnnxPriorConfig(**kw)
     if "flip" in flags:
         config = replace(config, flip_average=True)
+    if "multiscale" in flags:
+        config = replace(config, multiscale=True)
     return OnnxPrior(Path(arg).expanduser(), sidecar=ctx.get("sidecar"), config=config)
