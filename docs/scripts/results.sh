@@ -10,16 +10,19 @@ set -euo pipefail
 # MODES=reloc reruns only the reloc rows (e.g. after a front-end change); default: both modes.
 CKPT=${1:-models/checkpoints/ride_calibrator.pt}
 OUT=${2:-docs/results}
-FD=onnx:../shared/models/fastdepth/fastdepth_224.onnx
+# FD / FDKEY: the prior and its file-name key, as in results_clean.sh (e.g. FastDepth#multiscale:
+#   FD='onnx:../shared/models/fastdepth/fastdepth_224.onnx#multiscale' FDKEY=fastdepthms TABLE3_PRIORS= docs/scripts/results.sh)
+FD=${FD:-onnx:../shared/models/fastdepth/fastdepth_224.onnx}
+FDKEY=${FDKEY:-fastdepth}
 ALL=ride,ride_no_state,robust_scale_spatial,ride_shuffled_history,ride_shuffled_flow,ride_no_flow_conf,uniform_median,robust_scale,least_squares
 SOME=ride,ride_no_state,robust_scale_spatial,uniform_median,robust_scale,least_squares
 for mode in ${MODES:-rgbd reloc}; do
   # every 2nd frame; the outage removes the anchors of sequence frames 100-109
   .venv/bin/ride eval ../shared/data/icl_livingroom1 --map runs/icl_every10.ply --prior "$FD" --anchors $mode \
-    --every 2 --outage 100 10 --checkpoint "$CKPT" --methods $ALL --quiet --json "$OUT/results_icl_fastdepth_$mode.json"
+    --every 2 --outage 100 10 --checkpoint "$CKPT" --methods $ALL --quiet --json "$OUT/results_icl_${FDKEY}_$mode.json"
   for s in 1 9 15; do
     .venv/bin/ride eval runs/test_seeds/seed_$s --map runs/test_seeds/seed_$s/map.ply --prior "$FD" --anchors $mode \
-      --every 1 --outage 30 10 --checkpoint "$CKPT" --methods $ALL --quiet --json "$OUT/results_synth${s}_fastdepth_$mode.json"
+      --every 1 --outage 30 10 --checkpoint "$CKPT" --methods $ALL --quiet --json "$OUT/results_synth${s}_${FDKEY}_$mode.json"
   done
 done
 # per prior backend (the checkpoint is trained on a mixture of all three), rgbd anchors, test seeds

@@ -178,6 +178,10 @@ def main() -> None:
         print("\n".join(tta_checks[key]))
         print(f"- icl_livingroom1 reloc, {short}: RIDE δ1 {r['delta1']:.4f} ({'✓' if r['delta1'] >= 0.93 else '✗'} ≥ 0.93), "
               f"AbsRel {r['abs_rel']:.4f} ({'✓' if r['abs_rel'] <= 0.09 else '✗'} ≤ 0.09)")
+    for key, table, what, short, said in TTA:           # outage runs with a FastDepth variant, where run
+        for mode in ("rgbd", "reloc"):
+            for title, d in runs(root, mode, "results", key):
+                outage_checks += outage_bar(f"{title} ({short})", mode, d["methods"])
     print("\nOutage (Table 1b):\n")
     print("\n".join(outage_checks))
 
