@@ -106,6 +106,45 @@ def format_render_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def bench_prior(seq, specs: list[str], *, frames: int = 40, warmup: int = 3, threads: int = 2) -> dict:
+    """Time per frame of prior backends (``PriorBackend.run``: network, resize, Eq. 3) on the
+    same frames, every spec in turn on each frame so that they share the machine's noise; the
+    first spec is the baseline of the ratios. ``frames`` frames spread over ``seq`` after
+    ``warmup`` untimed ones. A spec that needs the reference depth (``simulated``) gets it."""
+    from ride.prior import FrameContext, make_prior
+
+    if not specs or len(set(specs)) != len(specs):
+        raise ValueError(f"bench prior needs distinct prior specs, got {specs}")
+    if any(s.split(":", 1)[0] == "map" for s in specs):
+        raise ValueError("bench prior times image priors; the map prior's cost is the render (ride bench render)")
+    priors = {s: make_prior(s, intra_op_threads=threads) if s.startswith("onnx:") else make_prior(s) for s in specs}
+    idx = np.linspace(0, len(seq) - 1, frames + warmup).astype(int)
+    times: dict[str, list[float]] = {s: [] for s in specs}
+    for n, i in enumerate(idx):
+        img, ctx = seq.load_rgb(int(i)), FrameContext(index=int(i), depth_gt=seq.load_depth(int(i)))
+        for s, prior in priors.items():
+            t0 = time.perf_counter()
+            prior.run(img, prior.init_state(), frame_ctx=ctx)
+            if n >= warmup:
+                times[s].append((time.perf_counter() - t0) * 1e3)
+    rows = {s: {"name": priors[s].name, "median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95))}
+            for s, t in times.items()}
+    base = rows[specs[0]]["median_ms"]
+    for r in rows.values():
+        r["ratio_median"] = r["median_ms"] / base
+    return {"variants": rows, "baseline": specs[0], "frames": frames, "warmup": warmup, "threads": threads,
+            "size": list(seq.load_rgb(0).shape[:2])}
+
+
+def format_prior_table(result: dict) -> str:
+    lines = [f"{'prior':<36} {'median ms':>10} {'p95 ms':>8} {'× baseline':>11}"]
+    for r in result["variants"].values():
+        lines.append(f"{r['name']:<36} {r['median_ms']:>10.1f} {r['p95_ms']:>8.1f} {r['ratio_median']:>11.2f}")
+    h, w = result["size"]
+    lines.append(f"{result['frames']} frames at {w}x{h}, {result['threads']} threads, baseline {result['baseline']}")
+    return "\n".join(lines)
+
+
 def write_json(result: dict, path: str | Path) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(result, indent=2) + "\n")

@@ -254,6 +254,18 @@ def _cmd_bench_pipeline(a: argparse.Namespace) -> int:
     return _emit(text, {"variants": runs, "baseline": str(budgets[0])}, a.json)
 
 
+def _cmd_bench_prior(a: argparse.Namespace) -> int:
+    from ride.bench import bench_prior, environment, format_prior_table
+    from ride.sequence import Sequence
+
+    try:
+        res = bench_prior(Sequence(a.seq), a.prior, frames=a.frames, warmup=a.warmup, threads=a.threads)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    res.update({"seq": a.seq, "environment": environment()})
+    return _emit(format_prior_table(res), res, a.json)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ride.reloc import LocalizerConfig, PnPConfig
 
@@ -320,6 +332,15 @@ def build_parser() -> argparse.ArgumentParser:
                          "ratios); default: the matcher's own")
     bp.add_argument("--json")
     bp.set_defaults(fn=_cmd_bench_pipeline)
+    bq = bn.add_parser("prior", help="prior backends per frame, interleaved on the same frames")
+    bq.add_argument("seq", help="a TUM-layout sequence (with depth, for a simulated prior)")
+    bq.add_argument("--prior", nargs="+", required=True,
+                    help="prior specs, e.g. onnx:PATH onnx:PATH#flip onnx:PATH#multiscale (the first is the baseline)")
+    bq.add_argument("--frames", type=int, default=40)
+    bq.add_argument("--warmup", type=int, default=3)
+    bq.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    bq.add_argument("--json")
+    bq.set_defaults(fn=_cmd_bench_prior)
     # Listed for --help; main() hands "ride bench calibrator ..." to export.bench (torch) before parsing.
     bn.add_parser("calibrator", help="calibrator step: torch vs onnxruntime in one run (needs '.[export]')")
 

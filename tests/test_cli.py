@@ -104,3 +104,20 @@ def test_reloc_eval_and_bench_pipeline_take_the_xfeat_budget(tiny_seq, tmp_path,
     assert few <= 40 < many
     assert all(v["timings_ms"]["total"]["median"] > 0 for v in b["variants"].values())
     assert "total median / baseline (40)" in capsys.readouterr().out
+
+
+def test_bench_prior_interleaves_specs_against_the_first(tiny_seq, tmp_path, capsys):
+    """ride bench prior times each spec on the same frames; the first is the baseline (ratio 1)."""
+    path = tmp_path / "prior.json"
+    assert main(["bench", "prior", str(tiny_seq), "--prior", "simulated:1", "simulated:2", "--frames", "3",
+                 "--warmup", "1", "--json", str(path)]) == 0
+    b = json.loads(path.read_text())
+    assert b["baseline"] == "simulated:1" and set(b["variants"]) == {"simulated:1", "simulated:2"}
+    assert b["variants"]["simulated:1"]["ratio_median"] == 1.0
+    assert all(v["median_ms"] > 0 and v["p95_ms"] >= v["median_ms"] for v in b["variants"].values())
+    assert b["frames"] == 3 and b["environment"]["cpus"] >= 1
+    assert "baseline simulated:1" in capsys.readouterr().out
+    assert main(["bench", "prior", str(tiny_seq), "--prior", "map"]) == 2
+    assert "the map prior's cost is the render" in capsys.readouterr().err
+    assert main(["bench", "prior", str(tiny_seq), "--prior", "simulated:1", "simulated:1"]) == 2
+    assert "distinct prior specs" in capsys.readouterr().err
