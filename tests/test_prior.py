@@ -666,6 +666,21 @@ class TestMultiscale:
         np.testing.assert_allclose(got, 0.5 * (up[0] + up[1]), rtol=1e-5)
         assert np.abs(up[0] - up[1]).max() > 1e-3           # the two sizes do differ
 
+    def test_dynamic_model_runs_the_sizes_as_they_are(self, tmp_path):
+        # a model with symbolic h, w needs no rebind: the same session runs at every size
+        x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, "h", "w"])
+        y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 1, "h", "w"])
+        g = helper.make_graph([helper.make_node("ReduceMean", ["x"], ["m"], axes=[1], keepdims=1),
+                               helper.make_node("Add", ["m", "off"], ["y"])], "dyn", [x], [y],
+                              [helper.make_tensor("off", TensorProto.FLOAT, [], [0.25])])
+        p = write_model(tmp_path, g, input_size="dynamic", multiple_of=4, multiscale_sizes=[[8, 12]])
+        ms = make_prior(f"onnx:{p}#multiscale")
+        assert ms._extra[0][1] is ms._session
+        img = gradient_image(24, 40)
+        up = [cv2.resize(channel_mean_inverse(img, h, w), (40, 24), interpolation=cv2.INTER_LINEAR)
+              for h, w in ((24, 40), (8, 12))]
+        np.testing.assert_allclose(ms.run(img, None)[0].raw, 0.5 * (up[0] + up[1]), rtol=1e-5)
+
     def test_flip_and_multiscale_combine(self, tmp_path):
         p = write_model(tmp_path, reshape_graph(), multiscale_sizes=[[8, 12]])
         img = gradient_image(24, 40)
