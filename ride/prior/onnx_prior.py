@@ -326,7 +326,8 @@ class OnnxPrior:
         # (size, session) of the extra #multiscale runs; a fixed-size graph is rebound to each size
         self._extra: list[tuple[tuple[int, int], Any]] = []
         if self.config.multiscale:
-            self._extra = [(size, self._session if self.sidecar.input_size is None else self._rebound_session(size))
+            base = None if self.sidecar.input_size is None else self._zeros_output_shape(self._session, self.sidecar.input_size)
+            self._extra = [(size, self._session if base is None else self._rebound_session(size, base))
                            for size in self.sidecar.multiscale_sizes]
         self._mean = np.asarray(self.sidecar.mean, np.float32)
         self._inv_std = 1.0 / np.asarray(self.sidecar.std, np.float32)
@@ -381,26 +382,28 @@ class OnnxPrior:
             if len(shape) != len(s.shape) or any(isinstance(a, int) and a != b for a, b in zip(shape, s.shape)):
                 raise ConfigError(f"sidecar {sc.source}: state {s.input!r} declared {list(s.shape)}, model has {shape}")
 
-    def _rebound_session(self, size: tuple[int, int]):
+    def _rebound_session(self, size: tuple[int, int], base_shape: tuple[int, ...]):
         """A session of the fixed-size graph rebound to the network size ``size`` (h, w), checked
-        by one run on zeros: its output must scale with the input as the original's does."""
-        model = rebind_input_size(self.model_path, self.sidecar, size)
-        sess = self._open_session(model)
-        shapes = []
-        for s, hw in ((self._session, self.sidecar.input_size), (sess, size)):
-            x = np.zeros(self._input_shape(hw), np.float32)
-            try:
-                shapes.append(np.squeeze(s.run([self.sidecar.output_name], {self.sidecar.input_name: x})[0]).shape)
-            except Exception as e:  # onnxruntime's own exception types
-                raise ConfigError(f"prior {self.name}: {self.model_path} cannot run at multiscale size "
-                                  f"{list(size)} (sidecar {self.sidecar.source}): {e}") from None
+        by one run on zeros: its output must scale with the input as the original's
+        (``base_shape``, squeezed) does."""
+        sess = self._open_session(rebind_input_size(self.model_path, self.sidecar, size))
+        shape = self._zeros_output_shape(sess, size)
         (h0, w0), (h, w) = self.sidecar.input_size, size
-        expect = (round(shapes[0][0] * h / h0), round(shapes[0][1] * w / w0)) if len(shapes[0]) == 2 else None
-        if len(shapes[1]) != 2 or shapes[1] != expect:
+        expect = (round(base_shape[0] * h / h0), round(base_shape[1] * w / w0)) if len(base_shape) == 2 else None
+        if len(shape) != 2 or shape != expect:
             raise ConfigError(f"prior {self.name}: {self.model_path} rebound to {list(size)} gives output shape "
-                              f"{list(shapes[1])}, expected {list(expect or ())} (the graph has a size that "
+                              f"{list(shape)}, expected {list(expect or ())} (the graph has a size that "
                               f"cannot be rebound; sidecar {self.sidecar.source}, 'multiscale_sizes')")
         return sess
+
+    def _zeros_output_shape(self, sess, hw: tuple[int, int]) -> tuple[int, ...]:
+        """The squeezed output shape of ``sess`` on a zero input of network size ``hw``."""
+        try:
+            out = sess.run([self.sidecar.output_name], {self.sidecar.input_name: np.zeros(self._input_shape(hw), np.float32)})
+        except Exception as e:  # onnxruntime's own exception types
+            raise ConfigError(f"prior {self.name}: {self.model_path} cannot run at multiscale size "
+                              f"{list(hw)} (sidecar {self.sidecar.source}): {e}") from None
+        return np.squeeze(out[0]).shape
 
     def _input_shape(self, hw: tuple[int, int]) -> tuple[int, ...]:
         chw = (3, *hw) if self.sidecar.layout == "nchw" else (*hw, 3)
@@ -419,10 +422,14 @@ class OnnxPrior:
     def preprocess(self, image: np.ndarray, size: tuple[int, int] | None = None) -> np.ndarray:
         """uint8 [H, W, 3] → the network input tensor (float32, sidecar layout; the sidecar's size,
         or ``size`` (h, w))."""
+        return self._to_input(image.astype(np.float32) * np.float32(1.0 / 255.0), size)
+
+    def _to_input(self, x: np.ndarray, size: tuple[int, int] | None = None) -> np.ndarray:
+        """``preprocess`` from the image already as float32 RGB in [0, 1] (converted once per
+        frame however many sizes it runs at)."""
         sc = self.sidecar
-        h, w = size or sc.net_size(*image.shape[:2])
-        x = image.astype(np.float32) * np.float32(1.0 / 255.0)
-        if (h, w) != image.shape[:2]:
+        h, w = size or sc.net_size(*x.shape[:2])
+        if (h, w) != x.shape[:2]:
             x = cv2.resize(x, (w, h), interpolation=cv2.INTER_LINEAR)
         x = (x - self._mean) * self._inv_std
         if sc.layout == "nchw":
@@ -452,7 +459,8 @@ class OnnxPrior:
         image = validate_rgb(image)
         self._check_state(state)
         H, W = image.shape[:2]
-        feeds = {self.sidecar.input_name: self.preprocess(image)}
+        x01 = image.astype(np.float32) * np.float32(1.0 / 255.0)
+        feeds = {self.sidecar.input_name: self._to_input(x01)}
         if state is not None:
             feeds.update(state.tensors)
         outs = self._session.run(self._fetch, feeds)
@@ -463,7 +471,7 @@ class OnnxPrior:
             # pixel over the sizes valid there
             total, count = raw.astype(np.float64), ok.astype(np.float64)
             for size, sess in self._extra:
-                x = self.preprocess(image, size)
+                x = self._to_input(x01, size)
                 out = sess.run([self.sidecar.output_name], {self.sidecar.input_name: x})[0]
                 r, v = upsample_bilinear(*self._flip_mean(sess, x, *self._inverse(out)), H, W)
                 total += r
