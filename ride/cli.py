@@ -176,6 +176,7 @@ def _cmd_reloc_compare(a: argparse.Namespace) -> int:
 def _cmd_eval(a: argparse.Namespace) -> int:
     from ride.depth_eval import evaluate_depth, format_table
     from ride.ply import read_ply
+    from ride.reloc import LocalizerConfig
     from ride.sequence import Sequence
 
     if a.checkpoint:  # the learned calibrator is torch (models/), imported only when asked for
@@ -189,6 +190,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
                             frames=list(range(0, len(seq), a.every)), seed=a.seed,
                             outage=tuple(a.outage) if a.outage else None, matcher=a.matcher,
                             matcher_config=_matcher_config(a),
+                            localizer_config=LocalizerConfig(second_pass=True) if a.second_pass else None,
                             progress=not a.quiet)
     return _emit(format_table(result), result, a.json)
 
@@ -389,6 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="reloc mode: XFeat keypoints per image; default: the matcher's own (4096 MNN, 1024 LighterGlue)")
     ev.add_argument("--resize-max-px", type=int, default=None,
                     help="reloc mode: matcher detection size (longer side, px); 0 = full resolution; default: 480")
+    ev.add_argument("--second-pass", action=argparse.BooleanOptionalAction, default=LOC_DEFAULTS.second_pass,
+                    help="reloc mode: render again at the refined pose and re-match (about twice the front-end time)")
     ev.add_argument("--checkpoint", help="a trained calibrator (models/train.py); adds methods ride, ride_no_state")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--quiet", action="store_true")

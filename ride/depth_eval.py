@@ -55,7 +55,7 @@ from ride.geometry import invert_pose
 from ride.matching import DEFAULT_MATCHER, MatcherConfig, make_matcher
 from ride.metrics import frame_metrics, heldout_error, pooled_mean, tge, valid_depth_mask
 from ride.prior import FrameContext, PriorOutput, make_prior
-from ride.reloc import relocalize
+from ride.reloc import LocalizerConfig, relocalize
 from ride.reloc.evaluate import perturb_pose
 
 log = logging.getLogger(__name__)
@@ -277,8 +277,9 @@ class _Front:
     """Per-frame shared inputs: prior (with its state), anchors, flow."""
 
     def __init__(self, seq, prior_spec: str, gmap, config: DepthEvalConfig, matcher: str,
-                 matcher_config: MatcherConfig | None = None):
+                 matcher_config: MatcherConfig | None = None, localizer_config: LocalizerConfig | None = None):
         self.seq, self.gmap, self.config = seq, gmap, config
+        self.localizer = localizer_config or LocalizerConfig()
         self.prior = make_prior(prior_spec)
         self.prior_state = self.prior.init_state()
         self.K = seq.camera.K
@@ -299,7 +300,7 @@ class _Front:
             uv, z = rgbd.uv, rgbd.z
         else:
             T_coarse = perturb_pose(T_gt, cfg.noise_t_m, cfg.noise_r_deg, np.random.default_rng([cfg.seed, i]))
-            res = relocalize(image, T_coarse, self.gmap, self.K, self.matcher)
+            res = relocalize(image, T_coarse, self.gmap, self.K, self.matcher, self.localizer)
             T_cw, uv, z = res.T_cw, res.anchors.uv, res.anchors.z
             info["reloc_status"] = res.status.value
         if info["outage"]:
@@ -332,6 +333,7 @@ def evaluate_depth(seq,                                  # ride.sequence.Sequenc
                    outage: tuple[int, int] | None = None,  # (start, length) in sequence indices
                    matcher: str = DEFAULT_MATCHER,       # reloc mode only
                    matcher_config: MatcherConfig | None = None,  # reloc mode only; None = the defaults
+                   localizer_config: LocalizerConfig | None = None,  # reloc mode only; None = the defaults
                    progress: bool = False,
                    observer: Callable[[dict], None] | None = None,  # sees every method's output
                    ) -> dict:
@@ -356,10 +358,12 @@ def evaluate_depth(seq,                                  # ride.sequence.Sequenc
     impls = {name: make_method(name) for name in methods}
     if gmap is None and config.anchors == "reloc":
         raise ConfigError("reloc mode needs gmap (the metric 3DGS map)")
+    if localizer_config is not None and config.anchors != "reloc":
+        raise ConfigError("localizer_config (e.g. --second-pass) applies to reloc mode only, not anchors=rgbd")
     frames = list(range(len(seq))) if frames is None else seq.check_frames(frames)
     if not frames:
         raise ConfigError("frames is empty")
-    front = _Front(seq, prior_spec, gmap, config, matcher, matcher_config)
+    front = _Front(seq, prior_spec, gmap, config, matcher, matcher_config, localizer_config)
     if gmap is None and front.prior.kind == "map":
         raise ConfigError("the map prior needs gmap (the metric 3DGS map)")
     for m in impls.values():
@@ -412,6 +416,7 @@ def evaluate_depth(seq,                                  # ride.sequence.Sequenc
                    "matcher": matcher if config.anchors == "reloc" else None,
                    "xfeat_top_k": getattr(front.matcher, "top_k", None),
                    "matcher_resize_max_px": front.matcher.config.resize_max_px if front.matcher else None,
+                   "reloc_second_pass": front.localizer.second_pass if front.matcher else None,
                    "n_frames": len(frames),
                    "tge_occlusion_rel_tol": config.tge_occlusion_rel_tol},
         "frames": per_frame,

@@ -93,6 +93,15 @@ def test_reloc_eval_and_bench_pipeline_take_the_xfeat_budget(tiny_seq, tmp_path,
     e = json.loads(path.read_text())
     assert e["config"]["xfeat_top_k"] == 40 and e["config"]["matcher_resize_max_px"] is None
     assert all(f["n_anchors"] <= 40 for f in e["frames"])
+    assert e["config"]["reloc_second_pass"] is False
+    assert main(["eval", str(tiny_seq), "--map", str(tiny_seq / "map.ply"), "--prior", "simulated:1",
+                 "--anchors", "reloc", "--every", "6", "--methods", "robust_scale", "--second-pass",
+                 "--quiet", "--json", str(path)]) == 0
+    assert json.loads(path.read_text())["config"]["reloc_second_pass"] is True
+    capsys.readouterr()
+    assert main(["eval", str(tiny_seq), "--prior", "simulated:1", "--anchors", "rgbd", "--second-pass",
+                 "--quiet"]) == 2
+    assert "applies to reloc mode only" in capsys.readouterr().err
 
     path = tmp_path / "bench.json"
     assert main(["bench", "pipeline", str(tiny_seq), "--map", str(tiny_seq / "map.ply"), "--prior", "simulated",

@@ -196,3 +196,23 @@ def test_reloc_mode_passes_the_matcher_config(tmp_path):
     assert runs[None]["config"]["xfeat_top_k"] == 4096 and runs[40]["config"]["xfeat_top_k"] == 40
     few, many = ([f["n_anchors"] for f in runs[k]["frames"]] for k in (40, None))
     assert all(a <= 40 for a in few) and all(a > b for a, b in zip(many, few))
+
+
+def test_reloc_mode_passes_the_localizer_config(tmp_path):
+    """localizer_config reaches the front end: with the second pass (render again at the refined
+    pose, re-match) the anchors are those of the second match, so their count differs from the
+    one-pass run on some frame; the setting is recorded; rgbd mode refuses it."""
+    from ride.reloc import LocalizerConfig
+
+    root = generate_sequence(0, tmp_path, n_frames=3, width=320, height=240, n_gaussians=60_000, progress=False)
+    seq, gmap = Sequence(root), read_ply(root / "map.ply")
+    runs = {p: evaluate_depth(seq, prior_spec="simulated", anchors="reloc", methods=BASELINES[:1], gmap=gmap,
+                              noise_r_deg=4.0, localizer_config=LocalizerConfig(second_pass=p))
+            for p in (False, True)}
+    assert runs[False]["config"]["reloc_second_pass"] is False and runs[True]["config"]["reloc_second_pass"] is True
+    assert all(f["reloc_status"] == "OK" for r in runs.values() for f in r["frames"])
+    one, two = ([f["n_anchors"] for f in runs[p]["frames"]] for p in (False, True))
+    assert one != two
+    with pytest.raises(ConfigError, match="reloc mode only"):
+        evaluate_depth(seq, prior_spec="simulated", anchors="rgbd", methods=BASELINES[:1],
+                       localizer_config=LocalizerConfig(second_pass=True))

@@ -11,13 +11,16 @@ OUT=${2:-docs/results}
 #   FD='onnx:../shared/models/fastdepth/fastdepth_224.onnx#flip' FDKEY=fastdepthflip PRIOR_STUDY= docs/scripts/results_clean.sh
 FD=${FD:-onnx:../shared/models/fastdepth/fastdepth_224.onnx}
 FDKEY=${FDKEY:-fastdepth}
+# EVAL_ARGS: extra ride eval arguments for every run, e.g. the second-pass front end (Table 8):
+#   FD="$FD#flip,multiscale" FDKEY=fastdepthflipms2pass MODES=reloc EVAL_ARGS=--second-pass PRIOR_STUDY= docs/scripts/results_clean.sh
+EVAL_ARGS=${EVAL_ARGS:-}
 M=ride,robust_scale_spatial,uniform_median,robust_scale,least_squares
 for mode in ${MODES:-rgbd reloc}; do
   .venv/bin/ride eval ../shared/data/icl_livingroom1 --map runs/icl_every10.ply --prior "$FD" --anchors $mode \
-    --every 2 --checkpoint "$CKPT" --methods $M --quiet --json "$OUT/clean_icl_${FDKEY}_$mode.json"
+    --every 2 --checkpoint "$CKPT" --methods $M $EVAL_ARGS --quiet --json "$OUT/clean_icl_${FDKEY}_$mode.json"
   for s in 1 9 15; do
     .venv/bin/ride eval runs/test_seeds/seed_$s --map runs/test_seeds/seed_$s/map.ply --prior "$FD" --anchors $mode \
-      --every 1 --checkpoint "$CKPT" --methods $M --quiet --json "$OUT/clean_synth${s}_${FDKEY}_$mode.json"
+      --every 1 --checkpoint "$CKPT" --methods $M $EVAL_ARGS --quiet --json "$OUT/clean_synth${s}_${FDKEY}_$mode.json"
   done
 done
 # Table 4: the ICL reloc route with the simulated prior (ground truth through the error model of

@@ -157,8 +157,11 @@ def main() -> None:
             continue
         tta_checks[key] = []
         for mode in ("rgbd", "reloc"):
+            mode_runs = list(runs(root, mode, "clean", key))
+            if not mode_runs:                      # a front-end variant has reloc rows only
+                continue
             print(f"\n### {table} — {mode} anchors, {what}, uninterrupted routes\n")
-            for title, d in runs(root, mode, "clean", key):
+            for title, d in mode_runs:
                 print_table(f"**{title}** ({d['config']['n_frames']} frames)", CLEAN_HEAD,
                             lambda n: clean_row(label(n), d["methods"][n]), d["methods"])
                 tta_checks[key] += bars(title, mode, d["methods"])

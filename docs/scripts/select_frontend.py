@@ -6,8 +6,9 @@ only — never on the test seeds or ICL.
         --variant k1024=1024 --variant k2048=2048 --variant k4096_full=4096:0 \
         --checkpoint models/checkpoints/ride_calibrator.pt --json docs/results/selection_frontend_val.json
 
-A variant is NAME=TOP_K[:RESIZE_MAX_PX] (RESIZE 0 = detect at full resolution; default: the
-matcher config's 480 px). ``--data`` holds seed_<s>/ worlds (with map.ply) for the validation
+A variant is NAME=TOP_K[:RESIZE_MAX_PX][:2pass] (RESIZE 0 = detect at full resolution, empty =
+the matcher config's 480 px; ``2pass`` = the localizer's second pass, render again at the
+refined pose and re-match). ``--prior`` picks the prior (default: plain FastDepth). ``--data`` holds seed_<s>/ worlds (with map.ply) for the validation
 seeds of the training split: the training data (320×240) or the same worlds at 640×480
 (``ride synth --seed S --frames 60``).
 
@@ -42,13 +43,15 @@ from models.train import TrainConfig, load_checkpoint  # noqa: E402
 from ride.depth_eval import evaluate_depth  # noqa: E402
 from ride.matching import MatcherConfig  # noqa: E402
 from ride.ply import read_ply  # noqa: E402
+from ride.reloc import LocalizerConfig  # noqa: E402
 from ride.sequence import Sequence  # noqa: E402
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="training data root (seed_<s>/ folders)")
-    p.add_argument("--variant", action="append", required=True, metavar="NAME=TOP_K[:RESIZE_MAX_PX]")
+    p.add_argument("--variant", action="append", required=True, metavar="NAME=TOP_K[:RESIZE_MAX_PX][:2pass]")
+    p.add_argument("--prior", default=FASTDEPTH, help="prior spec (default: plain FastDepth)")
     p.add_argument("--checkpoint", default="models/checkpoints/ride_calibrator.pt")
     p.add_argument("--every", type=int, default=2)
     p.add_argument("--record-only", default="", help="comma list of variants measured but not eligible")
@@ -61,20 +64,26 @@ def main(argv=None) -> int:
     val = split_seeds(cfg.n_seeds, cfg.split_fractions, shuffle_seed=cfg.split_shuffle_seed)["val"]
     methods = ["ride"] + BASELINES
     variants: dict[str, MatcherConfig] = {}
+    localizers: dict[str, LocalizerConfig] = {}
     for v in a.variant:
         name, spec = v.split("=", 1)
-        k, _, rs = spec.partition(":")
+        parts = spec.split(":")
+        k, rs, flag = (parts + ["", ""])[:3]
+        if len(parts) > 3 or flag not in ("", "2pass"):
+            p.error(f"--variant {v!r}: expected NAME=TOP_K[:RESIZE_MAX_PX][:2pass]")
         kw = {"xfeat_top_k": int(k)}
         if rs:
             kw["resize_max_px"] = int(rs) or None
         variants[name] = MatcherConfig(**kw)
+        localizers[name] = LocalizerConfig(second_pass=flag == "2pass")
     runs: dict[str, dict] = {}
     for s in val:
         root = Path(a.data) / f"seed_{s}"
         seq, gmap = Sequence(root), read_ply(root / "map.ply")
         for k, mcfg in variants.items():
-            r = evaluate_depth(seq, prior_spec=FASTDEPTH, anchors="reloc", methods=methods, gmap=gmap,
-                               frames=list(range(0, len(seq), a.every)), matcher_config=mcfg)
+            r = evaluate_depth(seq, prior_spec=a.prior, anchors="reloc", methods=methods, gmap=gmap,
+                               frames=list(range(0, len(seq), a.every)), matcher_config=mcfg,
+                               localizer_config=localizers[k])
             n_anchors = float(np.mean([f["n_anchors"] for f in r["frames"]]))
             runs[f"seed_{s}/{k}"] = {"methods": r["methods"], "mode": "reloc", "seed": s, "variant": k,
                                      "image_size": [seq.camera.width, seq.camera.height],
@@ -97,8 +106,9 @@ def main(argv=None) -> int:
         print(f"{k}{' (record only)' if k in record_only else ''}: mean ride AbsRel {s['mean_abs_rel']:.4f}, δ1 {s['mean_delta1']:.4f}, "
               f"{s['mean_anchors']:.1f} anchors/frame, bars {s['bars_met']}/{s['bars_of']}")
     print(f"chosen: {best}")
-    Path(a.json).write_text(json.dumps({"checkpoint": a.checkpoint, "val_seeds": val, "every": a.every,
-                                        "variants": {k: {"xfeat_top_k": c.xfeat_top_k, "resize_max_px": c.resize_max_px}
+    Path(a.json).write_text(json.dumps({"checkpoint": a.checkpoint, "prior": a.prior, "val_seeds": val, "every": a.every,
+                                        "variants": {k: {"xfeat_top_k": c.xfeat_top_k, "resize_max_px": c.resize_max_px,
+                                                         "second_pass": localizers[k].second_pass}
                                                      for k, c in variants.items()},
                                         "record_only": sorted(record_only), "runs": runs, "score": score,
                                         "chosen": best}, indent=1))
