@@ -124,6 +124,7 @@ def bench_pipeline(seq, gmap, *, prior: str, matcher: str, frames: list[int], wa
         "frames": len(frames), "warmup": warmup, "size": [seq.camera.width, seq.camera.height],
         "working_size": list(runtime.working_size), "prior": prior, "matcher": matcher,
         "providers": runtime.calibrator.providers, "threads": threads,
+        "reloc_second_pass": runtime.config.localizer.second_pass,
         "load_s": t_load, "cold_start_s": t_cold, "first_frame_ms": first[0]["timings_ms"]["total"],
         "timings_ms": stage_stats(records, skip=warmup),
         "accuracy": {k: v for k, v in summarise(records[warmup:]).items() if k != "timings_ms"},

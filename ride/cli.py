@@ -228,32 +228,40 @@ def _cmd_demo(a: argparse.Namespace) -> int:
 
 
 def _cmd_bench_pipeline(a: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from ride.bench import environment
     from ride.bench_pipeline import bench_pipeline, format_pipeline_table
-    from ride.ply import read_ply
-    from ride.sequence import Sequence
-
     from ride.matching import DEFAULT_MATCHER, MatcherConfig
     from ride.pipeline import PipelineConfig
+    from ride.ply import read_ply
+    from ride.sequence import Sequence
 
     seq = Sequence(a.seq)
     frames = list(range(0, len(seq), a.every))[: a.frames]
     gmap = read_ply(a.map)
     budgets = a.xfeat_top_k or [None]
+    passes = list(dict.fromkeys(a.passes))
     runs = {}
-    for k in budgets:  # one process, one after the other, same frames: the first is the baseline
-        config = PipelineConfig(matcher=MatcherConfig(xfeat_top_k=k))
-        res = bench_pipeline(seq, gmap, prior=a.prior, matcher=a.matcher or DEFAULT_MATCHER, frames=frames,
-                             warmup=a.warmup, threads=a.threads, config=config)
-        res.update({"seq": a.seq, "map": a.map, "environment": environment(), "xfeat_top_k": k})
-        runs[str(k)] = res
+    # one process, one after the other, same frames: the first variant is the baseline
+    for k in budgets:
+        for n in passes:
+            config = PipelineConfig(matcher=MatcherConfig(xfeat_top_k=k),
+                                    localizer=replace(PipelineConfig().localizer, second_pass=n == 2))
+            res = bench_pipeline(seq, gmap, prior=a.prior, matcher=a.matcher or DEFAULT_MATCHER, frames=frames,
+                                 warmup=a.warmup, threads=a.threads, config=config)
+            res.update({"seq": a.seq, "map": a.map, "environment": environment(), "xfeat_top_k": k,
+                        "reloc_passes": n})
+            key = "/".join(([str(k)] if k is not None else []) + ([f"{n}pass"] if passes != [1] else []))
+            runs[key or "default"] = res
     if len(runs) == 1:
         return _emit(format_pipeline_table(res), res, a.json)
-    base = next(iter(runs.values()))["timings_ms"]["total"]["median"]
-    text = "\n\n".join(f"xfeat_top_k {k}:\n{format_pipeline_table(r)}\n"
-                        f"total median / baseline ({budgets[0]}): {r['timings_ms']['total']['median'] / base:.3f}"
+    first = next(iter(runs))
+    base = runs[first]["timings_ms"]["total"]["median"]
+    text = "\n\n".join(f"xfeat_top_k {r['xfeat_top_k']}, {r['reloc_passes']} reloc pass(es):\n{format_pipeline_table(r)}\n"
+                        f"total median / baseline ({first}): {r['timings_ms']['total']['median'] / base:.3f}"
                         for k, r in runs.items())
-    return _emit(text, {"variants": runs, "baseline": str(budgets[0])}, a.json)
+    return _emit(text, {"variants": runs, "baseline": first}, a.json)
 
 
 def _cmd_bench_prior(a: argparse.Namespace) -> int:
@@ -332,6 +340,9 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--xfeat-top-k", type=int, nargs="+", default=None,
                     help="XFeat keypoint budgets to run one after the other (the first is the baseline of the "
                          "ratios); default: the matcher's own")
+    bp.add_argument("--passes", type=int, nargs="+", choices=(1, 2), default=[1],
+                    help="relocalization passes to run one after the other (2 = render again at the refined pose "
+                         "and re-match); with --xfeat-top-k, every budget with every pass count")
     bp.add_argument("--json")
     bp.set_defaults(fn=_cmd_bench_pipeline)
     bq = bn.add_parser("prior", help="prior backends per frame, interleaved on the same frames")

@@ -69,6 +69,9 @@ def _serve_parser() -> argparse.ArgumentParser:
                                                                       "$RIDE_MAX_MESSAGE_MB or 16)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: $RIDE_THREADS "
                                                              "or 2)")
+    p.add_argument("--second-pass", action="store_true", default=None,
+                   help="relocalize twice: render again at the refined pose and re-match (more anchors, about twice "
+                        "the front-end time; default: $RIDE_SECOND_PASS or off)")
     p.add_argument("--api-key", action="append", default=None, metavar="KEY",
                    help="accept this API key (repeat; default: $RIDE_API_KEYS; none = no auth)")
     p.add_argument("--tls-cert", default=None, help="PEM certificate chain (default: $RIDE_TLS_CERT_FILE)")
@@ -101,7 +104,7 @@ def env_settings(a: argparse.Namespace) -> tuple[dict[str, Path], dict]:
 CLI_SETTINGS = {"prior": "prior", "matcher": "matcher", "host": "host", "grpc_port": "grpc_port",
                 "http_port": "http_port", "max_sessions": "max_sessions", "max_queued": "max_queued_frames",
                 "idle_timeout": "idle_timeout_s", "max_message_mb": "max_message_mb", "threads": "threads",
-                "demo": "demo"}
+                "demo": "demo", "second_pass": "second_pass"}
 
 
 def _merge_env(a: argparse.Namespace) -> None:
@@ -112,6 +115,15 @@ def _merge_env(a: argparse.Namespace) -> None:
     for arg, f in CLI_SETTINGS.items():
         setattr(a, arg, getattr(s, f))
     logging.getLogger().setLevel(logging.DEBUG if a.verbose else s.log_level)   # RIDE_LOG_LEVEL
+
+
+def pipeline_config(a: argparse.Namespace):
+    """The runtime's PipelineConfig: the serving defaults with the merged --second-pass."""
+    from dataclasses import replace
+
+    from ride.pipeline import PipelineConfig
+    config = PipelineConfig()
+    return replace(config, localizer=replace(config.localizer, second_pass=bool(a.second_pass)))
 
 
 def _demo_route(a: argparse.Namespace):
@@ -166,7 +178,7 @@ def serve_main(argv: list[str]) -> int:
             from ride.matching import DEFAULT_MATCHER
             from ride.ply import read_ply
             return Runtime({k: read_ply(v) for k, v in maps.items()}, prior=a.prior,
-                           matcher=a.matcher or DEFAULT_MATCHER, threads=a.threads)
+                           matcher=a.matcher or DEFAULT_MATCHER, threads=a.threads, config=pipeline_config(a))
 
         http = _start_http(a, settings, demo)
         server = serve(load, host=a.host, port=a.grpc_port, settings=settings)
@@ -175,7 +187,8 @@ def serve_main(argv: list[str]) -> int:
     except RideError as e:
         print(f"ride serve: error: {e}", file=sys.stderr)
         return 2
-    access = ", TLS" if settings.tls_cert_file else ""
+    access = ", second-pass reloc" if a.second_pass else ""
+    access += ", TLS" if settings.tls_cert_file else ""
     access += f", {len(settings.api_keys)} API keys" if settings.api_keys else ""
     print(f"ride serve: {sorted(maps)} on {a.host}:{server.port} (gRPC, health SERVING{access})", flush=True)
     if http is not None:

@@ -61,6 +61,8 @@ class Settings(BaseSettings):
     prior: str = Field("map", description="prior backend: map | onnx:PATH (simulated needs ground truth)")
     matcher: str | None = Field(None, description="matcher name; None = the runtime's default")
     threads: int = Field(2, ge=1, description="onnxruntime intra-op threads")
+    second_pass: bool = Field(False, description="relocalize twice: render again at the refined pose and re-match "
+                                                 "(more anchors and better depth, about twice the front-end time)")
     demo: bool = Field(False, description="generate a small synthetic world at start-up: its map is served as "
                                           "'demo' and the dashboard can play its route (/v1/demo/frames/{i})")
     # where

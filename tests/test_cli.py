@@ -114,6 +114,12 @@ def test_reloc_eval_and_bench_pipeline_take_the_xfeat_budget(tiny_seq, tmp_path,
     assert all(v["timings_ms"]["total"]["median"] > 0 for v in b["variants"].values())
     assert "total median / baseline (40)" in capsys.readouterr().out
 
+    assert main(["bench", "pipeline", str(tiny_seq), "--map", str(tiny_seq / "map.ply"), "--prior", "simulated",
+                 "--frames", "3", "--every", "3", "--warmup", "1", "--passes", "1", "2", "--json", str(path)]) == 0
+    b = json.loads(path.read_text())
+    assert b["baseline"] == "1pass" and [v["reloc_passes"] for v in b["variants"].values()] == [1, 2]
+    assert [v["reloc_second_pass"] for v in b["variants"].values()] == [False, True]   # what the Runtime ran with
+
 
 def test_bench_prior_interleaves_specs_against_the_first(tiny_seq, tmp_path, capsys):
     """ride bench prior times each spec on the same frames; the first is the baseline (ratio 1)."""

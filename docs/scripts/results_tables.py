@@ -107,11 +107,15 @@ def bars(name: str, mode: str, m: dict) -> list[str]:
     return out
 
 
-# FastDepth's test-time augmentations (docs/prior.md): the file key results_clean.sh writes with
-# FDKEY, the table, and how its title, its bar lines and its heading name it
+# FastDepth's test-time augmentations (docs/prior.md) and one front-end variant (docs/reloc.md):
+# the file key results_clean.sh writes with FDKEY, the table, and how its title, its bar lines
+# and its heading name it
 TTA = [("fastdepthflip", "Table 5", "FastDepth with test-time flip", "flip", "the test-time flip"),
        ("fastdepthms", "Table 6", "FastDepth multiscale", "multiscale", "multiscale FastDepth"),
-       ("fastdepthflipms", "Table 7", "FastDepth with flip and multiscale", "flip + multiscale", "flip and multiscale")]
+       ("fastdepthflipms", "Table 7", "FastDepth with flip and multiscale", "flip + multiscale", "flip and multiscale"),
+       # a front-end variant: the reloc rows of Table 7 rerun with the localizer's second pass
+       ("fastdepthflipms2pass", "Table 8", "FastDepth with flip and multiscale, second-pass relocalization",
+        "flip + multiscale + second pass", "flip, multiscale and the second pass")]
 
 
 def main() -> None:

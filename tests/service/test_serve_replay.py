@@ -54,3 +54,25 @@ def test_bad_map_arguments_name_the_problem(tmp_path):
         parse_maps([f"a={tmp_path / 'a.ply'}", f"a={tmp_path / 'a.ply'}"])
     with pytest.raises(ConfigError, match="is not a file"):
         parse_maps([f"b={tmp_path / 'missing.ply'}"])
+
+
+def test_second_pass_setting_reaches_the_runtime_config(monkeypatch):
+    """--second-pass or RIDE_SECOND_PASS turns on the localizer's second pass and keeps the other
+    serving defaults; a bad RIDE_SECOND_PASS is a ConfigError naming it."""
+    from ride.pipeline import SERVING_RENDER_SCALE
+    from service.main import _merge_env, _serve_parser, pipeline_config
+
+    def config(argv):
+        a = _serve_parser().parse_args(argv)
+        _merge_env(a)
+        return pipeline_config(a)
+
+    monkeypatch.delenv("RIDE_SECOND_PASS", raising=False)
+    assert config([]).localizer.second_pass is False
+    assert config(["--second-pass"]).localizer.second_pass is True
+    monkeypatch.setenv("RIDE_SECOND_PASS", "true")
+    c = config([])
+    assert c.localizer.second_pass is True and c.localizer.render_scale == SERVING_RENDER_SCALE
+    monkeypatch.setenv("RIDE_SECOND_PASS", "maybe")
+    with pytest.raises(ConfigError, match="RIDE_SECOND_PASS"):
+        config([])
