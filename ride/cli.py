@@ -242,12 +242,13 @@ def _cmd_bench_pipeline(a: argparse.Namespace) -> int:
     gmap = read_ply(a.map)
     budgets = a.xfeat_top_k or [None]
     passes = list(dict.fromkeys(a.passes))
+    localizer = PipelineConfig().localizer        # the serving defaults
     runs = {}
     # one process, one after the other, same frames: the first variant is the baseline
     for k in budgets:
         for n in passes:
             config = PipelineConfig(matcher=MatcherConfig(xfeat_top_k=k),
-                                    localizer=replace(PipelineConfig().localizer, second_pass=n == 2))
+                                    localizer=replace(localizer, second_pass=n == 2))
             res = bench_pipeline(seq, gmap, prior=a.prior, matcher=a.matcher or DEFAULT_MATCHER, frames=frames,
                                  warmup=a.warmup, threads=a.threads, config=config)
             res.update({"seq": a.seq, "map": a.map, "environment": environment(), "xfeat_top_k": k,

@@ -8,9 +8,9 @@ only — never on the test seeds or ICL.
 
 A variant is NAME=TOP_K[:RESIZE_MAX_PX][:2pass] (RESIZE 0 = detect at full resolution, empty =
 the matcher config's 480 px; ``2pass`` = the localizer's second pass, render again at the
-refined pose and re-match). ``--prior`` picks the prior (default: plain FastDepth). ``--data`` holds seed_<s>/ worlds (with map.ply) for the validation
-seeds of the training split: the training data (320×240) or the same worlds at 640×480
-(``ride synth --seed S --frames 60``).
+refined pose and re-match). ``--prior`` picks the prior (default: plain FastDepth). ``--data``
+holds seed_<s>/ worlds (with map.ply) for the validation seeds of the training split: the
+training data (320×240) or the same worlds at 640×480 (``ride synth --seed S --frames 60``).
 
 Per validation world and candidate, one ``evaluate_depth`` call in reloc mode (FastDepth prior,
 coarse poses 5 cm / 2° off, every ``--every``-th frame) scores RIDE and the per-frame baselines
