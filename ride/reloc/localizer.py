@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import enum
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -42,6 +42,7 @@ class LocalizerConfig:
     max_position_std_m: float = 0.10  # largest positional σ from the covariance: above is DEGENERATE
     second_pass: bool = False  # render again at the refined pose and re-match
     render_scale: float = 1.0  # render at this share of the query size, upsampled for matching
+    surface_samples: int = 2048  # map points sampled from the render on a grid (RelocResult.surface)
     # (the matcher detects at ≤ 480 px anyway; the render scales with pixels)
 
     def __post_init__(self) -> None:
@@ -64,6 +65,9 @@ class RelocResult:
     anchors: Anchors  # empty unless status is OK
     quality: PoseQuality | None
     timings_ms: dict[str, float]
+    # [N, 3] float32 world points of the rendered surface on a grid over the frame (no depth edges):
+    # what the map says is in view, for anchors of the frames tracked after this one
+    surface: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -118,7 +122,7 @@ def relocalize(
         res2 = _one_pass(image, res.T_cw, T_cw_coarse, gmap, K, matcher, config)
         if res2.ok:
             t = {k: res.timings_ms[k] + res2.timings_ms[k] for k in res.timings_ms}
-            res = RelocResult(res2.T_cw, T_cw_coarse, res2.status, res2.message, res2.anchors, res2.quality, t)
+            res = replace(res2, T_cw_coarse=T_cw_coarse, timings_ms=t)
     res.timings_ms["total"] = (time.perf_counter() - t_start) * 1e3
     return res
 
@@ -207,4 +211,22 @@ def _one_pass(image, T_cw_render, T_cw_coarse, gmap, K, matcher, config) -> Relo
         anchors,
         quality,
         timings,
+        surface=sample_surface(depth_r, mask, K, T_cw_render, config),
     )
+
+
+def sample_surface(
+    depth: np.ndarray, mask: np.ndarray, K: np.ndarray, T_cw_render: np.ndarray, config: LocalizerConfig
+) -> np.ndarray | None:
+    """About ``config.surface_samples`` world points of the render (depth at the query size,
+    rendered at ``T_cw_render``) on a regular grid, off depth edges. None when 0 are asked for."""
+    if config.surface_samples <= 0:
+        return None
+    H, W = depth.shape
+    step = max(1.0, float(np.sqrt(H * W / config.surface_samples)))
+    us, vs = np.arange(step / 2, W, step), np.arange(step / 2, H, step)
+    uv = np.stack(np.meshgrid(us, vs), -1).reshape(-1, 2)
+    ui, vi = uv.astype(np.int64).T
+    uv = uv[mask[vi, ui]]
+    p_w, valid = lift_matches(uv, depth, K, invert_pose(T_cw_render), config.edge_rel_depth)
+    return p_w[valid].astype(np.float32)

@@ -40,6 +40,7 @@ from ride.prior.base import FrameContext, PriorOutput
 from ride.reloc import Anchors, LocalizerConfig, RelocResult, RelocStatus, relocalize
 from ride.reloc.matching import DEFAULT_MATCHER, MatcherConfig, make_matcher
 from ride.reloc.pnp import PoseQuality
+from ride.reloc.tracking import TrackingConfig, plan, seed_points, surface_anchors, to_gray, track_anchors
 from ride.render.gaussians import GaussianMap
 from ride.runtime.identity import ServedIdentity, identify
 from ride.runtime.state import STATE_FORMAT, STATE_VERSION, SessionState  # noqa: F401 (re-exported)
@@ -57,6 +58,9 @@ class PipelineConfig:
     # per frame with equal or better poses (docs/runtime.md); ride reloc eval keeps full-size renders
     localizer: LocalizerConfig = field(default_factory=lambda: LocalizerConfig(render_scale=SERVING_RENDER_SCALE))
     flow: FlowConfig = field(default_factory=FlowConfig)
+    # between relocalizations the pose comes from the last anchors tracked into the frame
+    # (ride.reloc.tracking); disabled, every frame relocalizes (the paper)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
     matcher: MatcherConfig = field(default_factory=MatcherConfig)  # the runtime's matcher settings
     cut_resets_flow: bool = True  # a detected cut (ride.flow.detect_cut) counts as missing flow
     overlap: bool = True  # run prior and flow beside relocalization when the prior does not need
@@ -92,7 +96,9 @@ class FrameResult:
     alpha_obs: float | None  # this frame's observation (Eq. 7), None when not valid
     flow_used: bool  # False on the first frame, after a cut or without a previous image
     timings_ms: dict[str, float]  # render, match, pnp, reloc, prior, flow, calibrator, total
-    relocalized: bool = True  # False when the caller supplied the anchors and pose (no render/match/PnP)
+    relocalized: bool = True  # True when this frame ran render + match + PnP against the map
+    pose_source: str = "reloc"  # reloc | track (anchors tracked from the last frame) | given (caller) | coarse
+    cpu_ms: dict[str, float] = field(default_factory=dict)  # thread CPU per stage, same keys as timings_ms
     prior: PriorOutput | None = None  # this frame's P_t, floor mask and R_t at [H, W] (what the calibrator saw)
     flow: FlowResult | None = None  # b_t to the previous frame at the working size, None when not used
 
@@ -220,46 +226,63 @@ def step(
     ``anchors`` given: the frame's metric anchors come from the caller (e.g. a depth sensor) and
     ``frame.T_cw_coarse`` is taken as the pose; nothing is rendered or matched. ``drop_anchors``:
     relocalize as usual but give the calibrator no anchors (an anchor outage; the memory carries
-    the scale)."""
-    t_start = time.perf_counter()
+    the scale).
+
+    Without caller anchors the pose comes from tracking the last frame's anchors into this one
+    (``ride.reloc.tracking``) when the schedule allows and the tracked pose passes its checks,
+    else from relocalization against the map; ``FrameResult.pose_source`` says which."""
+    t_start, c_start = time.perf_counter(), time.process_time()
     image, T_coarse, ts = check_frame(frame, state)
     if anchors is None and state.map_id is None:
         raise InvalidInputError("this session has no map: each frame must bring its anchors")
     gmap = runtime.maps.get(state.map_id) if state.map_id is not None else None
     cfg = runtime.config
     timings: dict[str, float] = {}
+    # process CPU per stage is exact only when the stages run one after another (overlap off) in
+    # a process stepping one session; otherwise only the step's total is reported
+    cpu: dict[str, float] = {}
+    serial = runtime._side is None
+
+    def cpu_since(c0: float) -> float:
+        return (time.process_time() - c0) * 1e3
 
     Wc, Hc = runtime.working_size
     small = cv2.resize(image, (Wc, Hc), interpolation=cv2.INTER_AREA)
 
     def prior_and_flow(T_cw: np.ndarray) -> tuple:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ctx = FrameContext(index=state.frame_index, gmap=gmap, T_cw=T_cw, K=state.K, depth_gt=depth_gt)
         out = runtime.prior.run(image, state.prior_state, frame_ctx=ctx)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         flow: FlowResult | None = None
         if state.prev_image is not None:
             flow = compute_flow(small, state.prev_image, cfg.flow)
             if cfg.cut_resets_flow and detect_cut(flow, cfg.flow):
                 flow = None
+        if serial:
+            cpu["prior"], cpu["flow"] = (c1 - c0) * 1e3, cpu_since(c1)
         return out, flow, (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
 
     # A prior that needs the refined pose (the map) runs after relocalization; any other beside it.
     side = None
     if runtime._side is not None and runtime.prior.kind != "map" and anchors is None:
         side = runtime._side.submit(prior_and_flow, T_coarse)
+    c0 = time.process_time()
+    gray = to_gray(image) if cfg.tracking.enabled and anchors is None else None
+    source = "given"
     if anchors is None:
-        reloc = relocalize(image, T_coarse, gmap, state.K, runtime.matcher, cfg.localizer)
-        timings.update({k: v for k, v in reloc.timings_ms.items() if k != "total"})
-        timings["reloc"] = reloc.timings_ms["total"]
+        reloc, source, track_points = _locate(image, gray, T_coarse, gmap, state, runtime, timings)
     else:
-        reloc = _given_anchors(anchors, T_coarse)
-    calib_anchors = reloc.anchors if not drop_anchors else Anchors.empty()
+        reloc, track_points = _given_anchors(anchors, T_coarse), None
+    if serial:
+        cpu["track" if source == "track" else "reloc"] = cpu_since(c0)
+    feed = not drop_anchors and (source != "track" or cfg.tracking.feed_anchors)
+    calib_anchors = reloc.anchors if feed else Anchors.empty()
     (prior_out, prior_state), flow, timings["prior"], timings["flow"] = (
         side.result() if side is not None else prior_and_flow(reloc.T_cw)
     )
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     P_small, floor_small = prior_to_working(prior_out.prior, prior_out.floor_mask, Wc, Hc)
     uv_small = anchors_to_working(calib_anchors.uv, state.width, state.height, Wc, Hc)
     cal, cal_state = runtime.calibrator.step(
@@ -268,6 +291,9 @@ def step(
     depth, valid = apply_field(prior_out.prior, prior_out.floor_mask, cal, state.width, state.height)
     timings["calibrator"] = (time.perf_counter() - t0) * 1e3
     timings["total"] = (time.perf_counter() - t_start) * 1e3
+    if serial:
+        cpu["calibrator"] = cpu_since(c0)
+    cpu["total"] = cpu_since(c_start)
 
     result = FrameResult(
         index=state.frame_index,
@@ -286,10 +312,14 @@ def step(
         alpha_obs=float(cal.alpha_obs) if cal.obs_valid else None,
         flow_used=flow is not None,
         timings_ms=timings,
-        relocalized=anchors is None,
+        relocalized=source == "reloc",
+        pose_source=source if reloc.ok else "coarse",
+        cpu_ms=cpu,
         prior=prior_out,
         flow=flow,
     )
+    tracked = reloc.ok and source in ("reloc", "track") and gray is not None
+    points = track_points  # tracked into the next frame
     new_state = replace(
         state,
         frame_index=state.frame_index + 1,
@@ -298,8 +328,85 @@ def step(
         prev_image=small,
         prior_state=prior_state,
         calibrator=cal_state,
+        track_gray=gray if tracked else None,
+        track_points=points if tracked else None,
+        map_points=(_surface(reloc) if source == "reloc" else state.map_points) if tracked else None,
+        since_reloc=0 if source != "track" else state.since_reloc + 1,
+        reloc_points=(len(points) if source == "reloc" else state.reloc_points) if tracked else 0,
     )
     return result, new_state
+
+
+def _surface(reloc: RelocResult) -> Anchors:
+    """A relocalization's sampled map surface as points to warp (only ``p_w`` is used)."""
+    p_w = reloc.surface if reloc.surface is not None else reloc.anchors.p_w
+    n = len(p_w)
+    return Anchors(np.zeros((n, 2), np.float32), np.zeros(n, np.float32), np.ones(n, np.float32), p_w)
+
+
+def _locate(
+    image: np.ndarray,
+    gray: np.ndarray | None,
+    T_coarse: np.ndarray,
+    gmap: GaussianMap,
+    state: SessionState,
+    runtime: Runtime,
+    timings: dict[str, float],
+) -> tuple[RelocResult, str, Anchors | None]:
+    """This frame's pose and anchors: tracked from the last frame when ``plan`` allows it and the
+    tracked pose passes its checks, else relocalized against the map. (result, "track" | "reloc")."""
+    cfg = runtime.config
+    has_track = gray is not None and state.track_points is not None and state.track_gray is not None
+    why = plan(cfg.tracking, has_track=has_track and state.T_cw_last is not None, since_reloc=state.since_reloc)
+    if why is None:
+        tr = track_anchors(
+            state.track_gray,
+            gray,
+            state.track_points,
+            state.reloc_points,
+            state.T_cw_last,
+            T_coarse,
+            state.K,
+            cfg.tracking,
+            max_jump_m=cfg.localizer.max_jump_m,
+            max_jump_deg=cfg.localizer.max_jump_deg,
+        )
+        timings["track"] = tr.ms
+        if tr.ok:
+            # the calibrator's anchors: the map surface sampled at the last relocalization, seen
+            # from the tracked pose
+            anchors = surface_anchors(
+                state.map_points.p_w,
+                tr.T_cw,
+                state.K,
+                state.width,
+                state.height,
+                k=cfg.localizer.anchors.max_anchors,
+                seed=state.frame_index,
+            )
+            msg = f"{tr.message}; {len(anchors)} anchors from the map surface at the tracked pose"
+            reloc = RelocResult(tr.T_cw, T_coarse, RelocStatus.OK, msg, anchors, tr.quality, {})
+            return reloc, "track", tr.anchors
+        why = f"tracking failed: {tr.message}"
+    reloc = relocalize(image, T_coarse, gmap, state.K, runtime.matcher, cfg.localizer)
+    # the points tracked into the next frame: the matched anchors moved onto their pixels' rays
+    seeds = seed_points(reloc.anchors, reloc.T_cw, state.K) if reloc.ok and cfg.tracking.enabled else None
+    if reloc.ok and cfg.tracking.enabled and cfg.tracking.surface_on_reloc and reloc.surface is not None:
+        surf = surface_anchors(
+            reloc.surface,
+            reloc.T_cw,
+            state.K,
+            state.width,
+            state.height,
+            k=cfg.localizer.anchors.max_anchors,
+            seed=state.frame_index,
+        )
+        reloc = replace(reloc, anchors=surf)
+    timings.update({k: v for k, v in reloc.timings_ms.items() if k != "total"})
+    timings["reloc"] = reloc.timings_ms["total"]
+    if cfg.tracking.enabled:
+        reloc = replace(reloc, message=f"{reloc.message} (relocalized: {why})")
+    return reloc, "reloc", seeds
 
 
 def given_anchors(

@@ -18,11 +18,14 @@ import numpy as np
 from ride.calibrate.calibrator import CalibratorStateArrays
 from ride.errors import InvalidInputError
 from ride.prior.base import PriorState
+from ride.reloc.anchors import Anchors
 from ride.runtime.identity import StateIdentity
 
 STATE_FORMAT = "ride.session_state"
-STATE_VERSION = 2  # 2: the header names what produced the state (identity)
+STATE_VERSION = 3  # 2: the header names what produced the state (identity); 3: tracked anchors
+READS_VERSIONS = (2, 3)  # a version-2 state continues with nothing tracked (the next frame relocalizes)
 _HEADER_FIELDS = ("map_id", "width", "height", "frame_index", "last_timestamp_ns", "identity")
+_TRACK_ARRAYS = ("track_gray",) + tuple(f"{n}_{a}" for n in ("track", "map") for a in ("uv", "z", "score", "p_w"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,6 +43,14 @@ class SessionState:
     prev_image: np.ndarray | None = None  # [h, w, 3] uint8 previous frame at the working size (flow)
     prior_state: PriorState | None = None
     calibrator: CalibratorStateArrays | None = None
+    # between relocalizations (ride.reloc.tracking): the last frame at full size as the tracker
+    # reads it, its anchors (tracked into the next frame), frames since the last relocalization
+    # and how many anchors that one gave
+    track_gray: np.ndarray | None = None  # [H, W] uint8
+    track_points: Anchors | None = None  # the points tracked into the next frame (pixels in track_gray)
+    map_points: Anchors | None = None  # the last relocalization's anchors, warped into tracked frames
+    since_reloc: int = 0
+    reloc_points: int = 0  # points the last relocalization gave the tracker
 
     @property
     def nbytes(self) -> int:
@@ -47,6 +58,9 @@ class SessionState:
         n = self.K.nbytes + (0 if self.T_cw_last is None else self.T_cw_last.nbytes)
         n += 0 if self.prev_image is None else self.prev_image.nbytes
         n += 0 if self.prior_state is None else sum(a.nbytes for a in self.prior_state.tensors.values())
+        n += 0 if self.track_gray is None else self.track_gray.nbytes
+        for a in (self.track_points, self.map_points):
+            n += 0 if a is None else a.uv.nbytes + a.z.nbytes + a.score.nbytes + a.p_w.nbytes
         return n + (0 if self.calibrator is None else self.calibrator.nbytes)
 
     def to_bytes(self) -> bytes:
@@ -60,6 +74,8 @@ class SessionState:
             "frame_index": self.frame_index,
             "last_timestamp_ns": self.last_timestamp_ns,
             "identity": self.identity.to_dict(),
+            "since_reloc": self.since_reloc,
+            "reloc_points": self.reloc_points,
         }
         arrays: dict[str, np.ndarray] = {"header": np.frombuffer(json.dumps(header).encode(), np.uint8), "K": self.K}
         if self.T_cw_last is not None:
@@ -70,6 +86,10 @@ class SessionState:
             arrays["prior_state"] = np.frombuffer(self.prior_state.to_bytes(), np.uint8)
         if self.calibrator is not None:
             arrays["calibrator"] = np.frombuffer(self.calibrator.to_bytes(), np.uint8)
+        if self.track_gray is not None and self.track_points is not None and self.map_points is not None:
+            arrays["track_gray"] = self.track_gray
+            for name, a in (("track", self.track_points), ("map", self.map_points)):
+                arrays |= {f"{name}_uv": a.uv, f"{name}_z": a.z, f"{name}_score": a.score, f"{name}_p_w": a.p_w}
         buf = io.BytesIO()
         np.savez(buf, **arrays)
         return buf.getvalue()
@@ -91,21 +111,23 @@ class SessionState:
             got = header.get("format") if isinstance(header, dict) else type(header).__name__
             raise InvalidInputError(f"not a RIDE session state (format {got!r})")
         version = header.get("version")
-        if isinstance(version, int) and not isinstance(version, bool) and version < STATE_VERSION:
+        if isinstance(version, int) and not isinstance(version, bool) and version < min(READS_VERSIONS):
             raise InvalidInputError(
                 f"session state version {version} comes from an older RIDE that did not record "
-                f"which weights and map produced it; this runtime reads version {STATE_VERSION} "
-                f"only: start a new session"
+                f"which weights and map produced it; this runtime reads versions "
+                f"{', '.join(map(str, READS_VERSIONS))}: start a new session"
             )
-        if version != STATE_VERSION:
+        if version not in READS_VERSIONS or isinstance(version, bool):
             raise InvalidInputError(
-                f"session state version {version!r} is not supported (this runtime reads version {STATE_VERSION})"
+                f"session state version {version!r} is not supported (this runtime reads versions "
+                f"{', '.join(map(str, READS_VERSIONS))})"
             )
         if "K" not in arrays or not set(_HEADER_FIELDS) <= set(header):
             raise InvalidInputError(f"session state bytes lack K or a header field (need {list(_HEADER_FIELDS)})")
         _check_header_types(header)
         prior = arrays.get("prior_state")
         calib = arrays.get("calibrator")
+        gray, track, points = _track_arrays(arrays, header)
         return cls(
             map_id=header["map_id"],
             K=arrays["K"],
@@ -118,7 +140,42 @@ class SessionState:
             prev_image=arrays.get("prev_image"),
             prior_state=None if prior is None else PriorState.from_bytes(prior.tobytes()),
             calibrator=None if calib is None else CalibratorStateArrays.from_bytes(calib.tobytes()),
+            track_gray=gray,
+            track_points=track,
+            map_points=points,
+            since_reloc=header.get("since_reloc", 0),
+            reloc_points=header.get("reloc_points", 0),
         )
+
+
+def _track_arrays(arrays: dict, header: dict) -> tuple[np.ndarray | None, Anchors | None, Anchors | None]:
+    """The tracker's part of a snapshot, checked against the header's frame size; all None when
+    absent (a version-2 state, or nothing tracked)."""
+    present = [k for k in _TRACK_ARRAYS if k in arrays]
+    if not present:
+        return None, None, None
+    if len(present) != len(_TRACK_ARRAYS):
+        raise InvalidInputError(f"session state has {present} but not all of {list(_TRACK_ARRAYS)}")
+    gray = arrays["track_gray"]
+    if gray.dtype != np.uint8 or gray.shape != (header["height"], header["width"]):
+        raise InvalidInputError(
+            f"session state track_gray is {gray.dtype} {gray.shape}, the frames are "
+            f"{header['height']}x{header['width']} uint8"
+        )
+    sets = []
+    for name in ("track", "map"):
+        uv, z, score, p_w = (arrays[f"{name}_{a}"] for a in ("uv", "z", "score", "p_w"))
+        m = z.shape[0] if z.ndim == 1 else -1
+        if m > 4096 or z.shape != (m,) or uv.shape != (m, 2) or score.shape != (m,) or p_w.shape != (m, 3):
+            raise InvalidInputError(
+                f"session state {name} points disagree in shape (at most 4096): uv {uv.shape}, z {z.shape}, "
+                f"score {score.shape}, p_w {p_w.shape}"
+            )
+        arrs = [np.asarray(a, np.float32) for a in (uv, z, score, p_w)]
+        if not all(np.all(np.isfinite(a)) for a in arrs):
+            raise InvalidInputError(f"session state {name} points are not finite")
+        sets.append(Anchors(uv=arrs[0], z=arrs[1], score=arrs[2], p_w=arrs[3]))
+    return gray, sets[0], sets[1]
 
 
 def _check_header_types(header: dict) -> None:
@@ -133,8 +190,10 @@ def _check_header_types(header: dict) -> None:
             ("height", is_int(header["height"])),
             ("frame_index", is_int(header["frame_index"]) and header["frame_index"] >= 0),
             ("last_timestamp_ns", header["last_timestamp_ns"] is None or is_int(header["last_timestamp_ns"])),
+            ("since_reloc", is_int(header.get("since_reloc", 0)) and 0 <= header.get("since_reloc", 0) < 2**31),
+            ("reloc_points", is_int(header.get("reloc_points", 0)) and 0 <= header.get("reloc_points", 0) <= 4096),
         )
         if not ok
     ]
     if bad:
-        raise InvalidInputError("session state header has invalid " + ", ".join(f"{k}={header[k]!r}" for k in bad))
+        raise InvalidInputError("session state header has invalid " + ", ".join(f"{k}={header.get(k)!r}" for k in bad))

@@ -162,7 +162,7 @@ class TestSnapshotIdentity:
         assert state.identity.calibrator == runtime.identity.calibrator.sha256
         with np.load(io.BytesIO(blob)) as z:  # the identity is in the header, readable without RIDE
             header = json.loads(z["header"].tobytes())
-        assert header["version"] == STATE_VERSION == 2
+        assert header["version"] == STATE_VERSION == 3
         assert header["identity"] == state.identity.to_dict()
         assert SessionState.from_bytes(state.to_bytes()).identity == state.identity
         restored = runtime.restore(blob)

@@ -15,6 +15,7 @@ import pytest
 from ride.data.sequence import Sequence
 from ride.errors import InvalidInputError
 from ride.eval.reloc_eval import perturb_pose
+from ride.geometry import pose_error
 from ride.render.ply import read_ply
 from ride.runtime.pipeline import QueryFrame, Runtime, SessionState
 from ride.synth import generate_sequence
@@ -255,14 +256,100 @@ def test_caller_anchors_skip_relocalization_and_are_what_the_calibrator_sees(seq
 
 
 def test_drop_anchors_relocalizes_but_the_memory_carries_the_scale(runtime, seq):
-    """An anchor outage: the frame is relocalized (status and pose as usual) but the calibrator
+    """An anchor outage: the frame is located (status, pose and its source as usual) but the calibrator
     gets no anchors, so it reports none and keeps α from its memory (gain 0: α moves only by the
     Eq. 8 drift, which is small between neighbouring frames)."""
     cam = seq.camera
     _, state = _run(runtime, seq, [0, 1])
     res, _ = runtime.step(_frame(seq, 2), state, drop_anchors=True)
     ref, _ = runtime.step(_frame(seq, 2), state)
-    assert res.relocalized and res.status == ref.status and np.array_equal(res.T_cw, ref.T_cw)
+    assert res.pose_source == ref.pose_source and res.status == ref.status and np.array_equal(res.T_cw, ref.T_cw)
     assert len(res.anchors_z) == 0 and len(ref.anchors_z) > 0 and res.alpha_obs is None
     assert res.scale_initialised and res.valid.mean() > 0.5 and res.depth.shape == (cam.height, cam.width)
     assert abs(res.alpha_global - float(state.calibrator.alpha_global[0])) < 0.01
+
+
+class TestTrackingBetweenRelocalizations:
+    """The realtime preset (the default): the pose is tracked between relocalizations; the paper
+    preset relocalizes every frame."""
+
+    def test_default_tracks_and_says_so(self, runtime, seq):
+        results, state = _run(runtime, seq, range(N_FRAMES))
+        sources = [r.pose_source for r in results]
+        assert sources[0] == "reloc" and "track" in sources, sources
+        for r in results:
+            assert r.relocalized == (r.pose_source == "reloc")
+            assert ("track" in r.timings_ms) == (r.pose_source == "track" or "tracking failed" in r.message)
+            assert ("render" in r.timings_ms) == r.relocalized
+            assert r.cpu_ms["total"] > 0 and len(r.anchors_z) > 0
+        tracked = [r for r in results if r.pose_source == "track"]
+        assert all("tracked" in r.message and "map surface" in r.message for r in tracked)
+        # the schedule: never more than reloc_interval - 1 tracked frames in a row
+        run = longest = 0
+        for s in sources:
+            run = run + 1 if s == "track" else 0
+            longest = max(longest, run)
+        assert longest <= runtime.config.tracking.reloc_interval - 1
+        # tracking continues the relocalized pose: its error stays at the relocalizations' level
+        err = {s: [pose_error(r.T_cw, seq[r.index].T_cw)[0] for r in results if r.pose_source == s] for s in sources}
+        assert np.median(err["track"]) < np.median(err["reloc"]) + 0.02, err
+
+    def test_paper_preset_relocalizes_every_frame(self, seq):
+        from ride.config import load_config
+
+        cfg = load_config(flags={"pipeline.preset": "paper", "pipeline.prior": "map"}, environ={})
+        assert not cfg.pipeline.tracking.enabled and cfg.pipeline.localizer.render_scale == 1.0
+        rt = cfg.pipeline.build_runtime({"room": read_ply(Path(seq.root) / "map.ply")})
+        results, state = _run(rt, seq, range(4))
+        assert all(r.relocalized and r.pose_source == "reloc" for r in results)
+        assert state.track_points is None and state.track_gray is None
+
+    def test_snapshot_mid_track_continues_identically(self, runtime, seq):
+        _, state = _run(runtime, seq, range(3))
+        assert state.track_points is not None and state.track_gray.shape == (seq.camera.height, seq.camera.width)
+        restored = runtime.restore(state.to_bytes())
+        a, _ = _run(runtime, seq, range(3, 6), state)
+        b, _ = _run(runtime, seq, range(3, 6), restored)
+        for x, y in zip(a, b):
+            assert x.pose_source == y.pose_source
+            _same(x, y)
+
+    def test_version_2_snapshot_continues_by_relocalizing(self, runtime, seq):
+        import io
+        import json
+
+        _, state = _run(runtime, seq, range(3))
+        with np.load(io.BytesIO(state.to_bytes())) as z:
+            arrays = {k: z[k] for k in z.files if not k.startswith(("track_", "map_"))}
+        header = json.loads(arrays["header"].tobytes())
+        header["version"] = 2
+        for k in ("since_reloc", "reloc_points"):
+            header.pop(k)
+        arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        old = runtime.restore(buf.getvalue())
+        assert old.track_points is None
+        res, _ = runtime.step(_frame(seq, 3), old)
+        assert res.pose_source == "reloc" and "nothing tracked" in res.message
+
+    @pytest.mark.parametrize(
+        "change, word",
+        [
+            (lambda a: a.update(track_gray=np.zeros((10, 10), np.uint8)), "track_gray"),
+            (lambda a: a.update(map_z=a["map_z"][:-1]), "map points disagree"),
+            (lambda a: a.pop("track_uv"), "not all of"),
+            (lambda a: a.update(track_p_w=np.full_like(a["track_p_w"], np.nan)), "not finite"),
+        ],
+    )
+    def test_bad_tracker_arrays_are_refused_by_name(self, runtime, seq, change, word):
+        import io
+
+        _, state = _run(runtime, seq, range(2))
+        with np.load(io.BytesIO(state.to_bytes())) as z:
+            arrays = {k: z[k] for k in z.files}
+        change(arrays)
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        with pytest.raises(InvalidInputError, match=word):
+            runtime.restore(buf.getvalue())
