@@ -52,12 +52,13 @@ from ride.paths import ARTIFACTS
 from ride.prior import DEFAULT_PRIOR, PRIOR_SCHEMES
 from ride.reloc import LocalizerConfig
 from ride.reloc.matching import DEFAULT_MATCHER, MATCHER_NAMES, MatcherConfig
+from ride.reloc.tracking import TrackingConfig
 from ride.runtime.pipeline import PipelineConfig
 
 ENV_PREFIX = "RIDE_"
 CONFIG_ENV = "RIDE_CONFIG"  # the TOML file when --config is not given
 MiB = 2**20
-LAYERS = ("default", "file", "env", "set", "flag")  # in the order they apply
+LAYERS = ("default", "preset", "file", "env", "set", "flag")  # in the order they apply
 _STEP = PipelineConfig()  # the serving defaults of the frame step
 
 
@@ -72,9 +73,28 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
 
 
+# Presets: named sets of pipeline defaults, applied above the built-in defaults and below every
+# other layer (``pipeline.preset``, ``--preset``, ``RIDE_PRESET``). ``realtime`` is the built-in
+# default: the pose is tracked between relocalizations, the render is at 0.6 of the frame.
+# ``paper`` is the paper's protocol: every frame relocalizes against a full-size render.
+PRESETS: dict[str, dict[tuple[str, ...], Any]] = {
+    "realtime": {},
+    "paper": {
+        ("pipeline", "tracking", "enabled"): False,
+        ("pipeline", "localizer", "render_scale"): 1.0,
+    },
+}
+DEFAULT_PRESET = "realtime"
+
+
 class PipelineSettings(_Section):
     """What the runtime computes; ``build_runtime`` turns it into a ``Runtime``."""
 
+    preset: Literal["realtime", "paper"] = Field(
+        DEFAULT_PRESET,
+        description="named defaults: realtime (track the pose between relocalizations, render at 0.6) "
+        "| paper (relocalize every frame against a full-size render)",
+    )
     prior: str = Field(
         DEFAULT_PRIOR,
         description="prior spec: fastdepth (packaged) | onnx:PATH[#flip,multiscale] "
@@ -95,6 +115,10 @@ class PipelineSettings(_Section):
         default_factory=lambda: _STEP.matcher, description="the matcher's settings (ride.reloc.matching.MatcherConfig)"
     )
     flow: FlowConfig = Field(default_factory=lambda: _STEP.flow, description="optical flow (ride.flow.FlowConfig)")
+    tracking: TrackingConfig = Field(
+        default_factory=lambda: _STEP.tracking,
+        description="the pose between relocalizations (ride.reloc.tracking.TrackingConfig)",
+    )
     cut_resets_flow: bool = Field(_STEP.cut_resets_flow, description="a detected cut counts as missing flow")
     overlap: bool = Field(
         _STEP.overlap,
@@ -126,6 +150,7 @@ class PipelineSettings(_Section):
         return PipelineConfig(
             localizer=self.localizer,
             flow=self.flow,
+            tracking=self.tracking,
             matcher=self.matching,
             cut_resets_flow=self.cut_resets_flow,
             overlap=self.overlap,
@@ -144,6 +169,17 @@ class PipelineSettings(_Section):
             providers=self.providers,
             threads=self.threads,
         )
+
+
+UNARY_RESERVE = 8  # gRPC handler threads beyond streams and waiting frames: health, sessions, stats
+
+
+def usable_cpus() -> int:
+    """CPU cores this process may run on (its affinity mask; ``os.cpu_count()`` where there is none)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
 
 
 class ServerSettings(_Section):
@@ -172,7 +208,24 @@ class ServerSettings(_Section):
     max_queued_frames: int = Field(4, ge=1, description="frames of one session waiting to start")
     idle_timeout_s: float = Field(300.0, gt=0, description="a session unused this long is evicted, s")
     max_message_mb: float = Field(16.0, gt=0, description="largest gRPC message and HTTP upload, MiB")
-    max_workers: int = Field(32, ge=1, description="gRPC handler threads: each open stream holds one")
+    step_workers: int = Field(
+        0,
+        ge=0,
+        description="frames computed at once across all sessions (the others wait their turn, "
+        "first come first served); 0 = the usable CPU cores",
+    )
+    max_streams: int = Field(
+        0,
+        ge=0,
+        description="open StreamFrames calls at once (each holds a handler thread); one more is "
+        "RESOURCE_EXHAUSTED at once; 0 = 2 x max_sessions",
+    )
+    max_workers: int = Field(
+        0,
+        ge=0,
+        description="gRPC handler threads, started as needed; 0 = max_streams + "
+        "max_sessions x (max_queued_frames + 1) waiting ProcessFrame calls + 8 for the other calls",
+    )
     keepalive_time_s: float = Field(30.0, gt=0, description="the server pings an idle connection this often, s")
     warmup: bool = Field(True, description="step one dummy frame before reporting SERVING")
     # access
@@ -232,6 +285,31 @@ class ServerSettings(_Section):
             if f is not None and not f.is_file():
                 raise ValueError(f"TLS file {f} is not a file")
         return self
+
+    @model_validator(mode="after")
+    def _pool_fits_streams(self) -> ServerSettings:
+        if self.max_workers and self.max_workers <= self.stream_limit:
+            raise ValueError(
+                f"max_workers ({self.max_workers}) must exceed max_streams ({self.stream_limit}): "
+                "open streams would leave no handler thread for health checks and the other calls"
+            )
+        return self
+
+    @property
+    def step_limit(self) -> int:
+        """Steps computed at once: ``step_workers``, or the CPU cores this process may use."""
+        return self.step_workers or usable_cpus()
+
+    @property
+    def stream_limit(self) -> int:
+        """Open StreamFrames calls at once: ``max_streams``, or 2 × ``max_sessions``."""
+        return self.max_streams or 2 * self.max_sessions
+
+    @property
+    def handler_threads(self) -> int:
+        """gRPC handler threads: ``max_workers``, or every open stream, every ProcessFrame call
+        the session queues can hold (each waits in its thread) and ``UNARY_RESERVE`` more."""
+        return self.max_workers or self.stream_limit + self.max_sessions * (self.max_queued_frames + 1) + UNARY_RESERVE
 
     @property
     def tls(self) -> bool:
@@ -378,6 +456,7 @@ def short_env() -> dict[str, tuple[str, ...]]:
     """The short environment names: ``RIDE_<KEY>`` for every server key, and four pipeline keys."""
     out = {ENV_PREFIX + name.upper(): ("server", name) for name in ServerSettings.model_fields}
     out |= {
+        ENV_PREFIX + "PRESET": ("pipeline", "preset"),
         ENV_PREFIX + "PRIOR": ("pipeline", "prior"),
         ENV_PREFIX + "MATCHER": ("pipeline", "matcher"),
         ENV_PREFIX + "THREADS": ("pipeline", "threads"),
@@ -487,6 +566,10 @@ def load_config(
     )
     merged = RideConfig().model_dump()
     sources: dict[str, str] = {}
+    preset = next((v for path, v, _ in reversed(layers) if path == ("pipeline", "preset")), DEFAULT_PRESET)
+    if preset not in PRESETS:
+        raise ConfigError(f"bad configuration: pipeline.preset: {unknown_name('preset', str(preset), list(PRESETS))}")
+    layers = [(path, value, f"preset {preset}") for path, value in PRESETS[preset].items()] + layers
     for path, value, label in layers:
         node = merged
         for p in path[:-1]:
@@ -531,7 +614,7 @@ def format_config(cfg: RideConfig) -> str:
     comment (TOML has no null), API keys are not printed."""
     lines = [
         "# the effective RIDE configuration; after each value, the layer it came from:",
-        "# default < file (--config / RIDE_CONFIG) < env (RIDE_*) < set (--set) < flag",
+        "# default < preset (pipeline.preset) < file (--config / RIDE_CONFIG) < env (RIDE_*) < set (--set) < flag",
     ]
     data = cfg.model_dump()
 
@@ -577,6 +660,7 @@ class Flag:
 
 
 FLAGS: dict[str, Flag] = {
+    "--preset": Flag("pipeline.preset", metavar="NAME", help="what it sets: ride config show --preset NAME"),
     "--prior": Flag("pipeline.prior", metavar="SPEC"),
     "--matcher": Flag("pipeline.matcher", metavar="NAME"),
     "--threads": Flag("pipeline.threads", type=int),
@@ -606,12 +690,14 @@ FLAGS: dict[str, Flag] = {
     "--max-queued": Flag("server.max_queued_frames", type=int),
     "--idle-timeout": Flag("server.idle_timeout_s", type=float, metavar="S"),
     "--max-message-mb": Flag("server.max_message_mb", type=float, metavar="MB"),
+    "--step-workers": Flag("server.step_workers", type=int, metavar="N"),
+    "--max-streams": Flag("server.max_streams", type=int, metavar="N"),
     "--api-key": Flag("server.api_keys", action="append", metavar="KEY", help="repeat for more keys"),
     "--tls-cert": Flag("server.tls_cert_file", metavar="PEM"),
     "--tls-key": Flag("server.tls_key_file", metavar="PEM"),
     "--demo": Flag("server.demo", action="true"),
 }
-PIPELINE_FLAGS = ("--prior", "--matcher", "--threads", "--second-pass", "--xfeat-top-k", "--resize-max-px")
+PIPELINE_FLAGS = ("--preset", "--prior", "--matcher", "--threads", "--second-pass", "--xfeat-top-k", "--resize-max-px")
 SERVER_FLAGS = (
     "--map",
     "--host",
@@ -621,6 +707,8 @@ SERVER_FLAGS = (
     "--max-queued",
     "--idle-timeout",
     "--max-message-mb",
+    "--step-workers",
+    "--max-streams",
     "--api-key",
     "--tls-cert",
     "--tls-key",

@@ -158,7 +158,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=60, help="frames of the synthetic route")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--local", action="store_true", help="step the runtime directly, no server (ride.runtime.demo)")
-    add_config_arguments(p, ("--prior", "--matcher", "--threads", "--second-pass"))
+    add_config_arguments(p, ("--preset", "--prior", "--matcher", "--threads", "--second-pass"))
     return p
 
 

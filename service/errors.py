@@ -47,6 +47,10 @@ class QueueFullError(ResourceExhaustedError):
     """The cap on queued frames of one session is reached (PROCESS_ALL)."""
 
 
+class TooManyStreamsError(ResourceExhaustedError):
+    """The cap on open StreamFrames calls of the replica is reached (``server.max_streams``)."""
+
+
 class FrameDroppedError(RideError):
     """A frame dropped unprocessed under DROP_STALE because a newer one arrived (unary calls)."""
 

@@ -13,6 +13,13 @@ never finished, so that ``server.stop`` hangs: tests/service/test_grpc_fuzz.py.)
 Streams: a reader thread decodes incoming frames into the session's queue while the handler
 answers them in order; when the client goes away (the RPC's termination callback fires before
 every frame was answered) its queued frames are discarded and the session is DETACHED.
+
+Handler threads: an open stream holds one for its whole life, even one that never sends a
+frame, and so does a ProcessFrame call while its frame waits. At most ``settings.stream_limit``
+streams are open at once (one more is answered RESOURCE_EXHAUSTED at once), and the pool
+(``settings.handler_threads``) has room for all of them, for every ProcessFrame call the session
+queues can hold and for a reserve, so health checks, CreateSession and GetServerStats are always
+served.
 """
 
 from __future__ import annotations
@@ -41,7 +48,7 @@ from ride.runtime.pipeline import QueryFrame, Runtime
 from service._gen import ride_pb2 as pb
 from service._gen import ride_pb2_grpc as pb_grpc
 from service.auth import ApiKeyInterceptor, ApiKeys, owner_of_for, server_credentials
-from service.errors import INTERNAL, NotReadyError, ResourceExhaustedError, status_of
+from service.errors import INTERNAL, NotReadyError, ResourceExhaustedError, TooManyStreamsError, status_of
 from service.metrics import default_metrics, observe_error, observe_frame
 from service.sessions import FrameStream, SessionManager
 from service.wire import (
@@ -58,6 +65,7 @@ log = logging.getLogger(__name__)
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Ride"].full_name  # "ride.v1.Ride"
 WARMUP_SIZE = (160, 120)  # W, H of the dummy warm-up frame
+STREAM_RETRY_S = 1.0  # the retry hint of a stream refused at the cap
 
 
 def _abort(context: grpc.ServicerContext, error: BaseException) -> None:
@@ -85,12 +93,27 @@ def _unary(fn: Callable) -> Callable:
 
 
 class RideServicer(pb_grpc.RideServicer):
-    """``ride.v1.Ride``. ``owner_of`` names the caller (API key) a session belongs to; None = no keys."""
+    """``ride.v1.Ride``. ``owner_of`` names the caller (API key) a session belongs to; None = no
+    keys. At most ``max_streams`` StreamFrames calls are open at once (None = no cap)."""
 
-    def __init__(self, owner_of: Callable[[grpc.ServicerContext], str | None] = lambda context: None):
+    def __init__(
+        self,
+        owner_of: Callable[[grpc.ServicerContext], str | None] = lambda context: None,
+        *,
+        max_streams: int | None = None,
+    ):
         self.manager: SessionManager | None = None  # set once the runtime is loaded and warm
         self.owner_of = owner_of
         self.ready_at: float | None = None  # time.monotonic() when the manager was set
+        self.max_streams = max_streams
+        self._streams_open = 0
+        self._streams_lock = threading.Lock()
+
+    @property
+    def streams_open(self) -> int:
+        """StreamFrames calls whose handler is running now."""
+        with self._streams_lock:
+            return self._streams_open
 
     def manager_or_unavailable(self) -> SessionManager:
         if self.manager is None:
@@ -119,7 +142,9 @@ class RideServicer(pb_grpc.RideServicer):
     @_unary
     def ProcessFrame(self, m: SessionManager, req: pb.Frame, owner: str | None) -> pb.FrameResult:
         outcome = m.process(req.session_id, frame_from_proto(req), owner=owner)
-        observe_frame(outcome.result, transport="grpc", dropped_before=outcome.dropped_before)
+        observe_frame(
+            outcome.result, transport="grpc", dropped_before=outcome.dropped_before, queue_ms=outcome.queue_ms
+        )
         return outcome_to_proto(outcome)
 
     @_unary
@@ -167,11 +192,36 @@ class RideServicer(pb_grpc.RideServicer):
         request_iterator: Iterator[pb.Frame],
         context: grpc.ServicerContext,
     ) -> Iterator[pb.FrameResult]:
+        with self._streams_lock:
+            open_now = self._streams_open
+            if self.max_streams is None or open_now < self.max_streams:
+                self._streams_open += 1
+        if self.max_streams is not None and open_now >= self.max_streams:
+            _abort(
+                context,
+                TooManyStreamsError(
+                    f"{open_now} streams are open (max_streams={self.max_streams}); close one or retry later",
+                    STREAM_RETRY_S,
+                ),
+            )
+        try:  # the slot is held while this handler runs, however it ends
+            yield from self._stream_frames(request_iterator, context)
+        finally:
+            with self._streams_lock:
+                self._streams_open -= 1
+
+    def _stream_frames(
+        self,
+        request_iterator: Iterator[pb.Frame],
+        context: grpc.ServicerContext,
+    ) -> Iterator[pb.FrameResult]:
         try:
             first = next(request_iterator, None)
             if first is None:
                 return
             stream = self.manager_or_unavailable().open_stream(first.session_id, owner=self.owner_of(context))
+        except grpc.RpcError:
+            return  # the client went away before its first frame
         except Exception as e:
             _abort(context, e)
         answered_all = threading.Event()
@@ -185,7 +235,9 @@ class RideServicer(pb_grpc.RideServicer):
         ).start()
         try:
             for outcome in stream:
-                observe_frame(outcome.result, transport="grpc", dropped_before=outcome.dropped_before)
+                observe_frame(
+                    outcome.result, transport="grpc", dropped_before=outcome.dropped_before, queue_ms=outcome.queue_ms
+                )
                 yield outcome_to_proto(outcome)
         except Exception as e:
             answered_all.set()  # the server ends this stream with a status; not a disconnect
@@ -284,6 +336,7 @@ class RideServer:
     port: int
     manager: SessionManager
     health: health.HealthServicer
+    servicer: RideServicer | None = None
 
     def stop(self, grace_s: float | None = None) -> None:
         """Stop serving (health NOT_SERVING first), wait up to ``grace_s`` for calls, stop the sweeper."""
@@ -318,7 +371,7 @@ def serve(
     keys = ApiKeys(settings.api_keys)
     credentials = server_credentials(settings.tls_cert_file, settings.tls_key_file)
     server = grpc.server(
-        futures.ThreadPoolExecutor(max_workers=settings.max_workers, thread_name_prefix="ride-grpc"),
+        futures.ThreadPoolExecutor(max_workers=settings.handler_threads, thread_name_prefix="ride-grpc"),
         interceptors=[ApiKeyInterceptor(keys)] if keys else None,
         options=[
             ("grpc.max_receive_message_length", n),
@@ -327,7 +380,7 @@ def serve(
             ("grpc.keepalive_timeout_ms", 10_000),
         ],
     )
-    servicer = RideServicer(owner_of or owner_of_for(keys))
+    servicer = RideServicer(owner_of or owner_of_for(keys), max_streams=settings.stream_limit)
     add_servicer(servicer, server)
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
@@ -351,6 +404,7 @@ def serve(
         max_sessions=settings.max_sessions,
         max_queued_frames=settings.max_queued_frames,
         idle_timeout_s=settings.idle_timeout_s,
+        step_workers=settings.step_limit,
         clock=clock,
     ).start()
     servicer.manager = manager
@@ -359,12 +413,15 @@ def serve(
     for name in ("", SERVICE_NAME):
         health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
     log.info(
-        "serving %s on %s:%d (maps %s, %s, %s)",
+        "serving %s on %s:%d (maps %s, %d steps at once, %d streams, %d handler threads, %s, %s)",
         SERVICE_NAME,
         host,
         bound,
         sorted(rt.maps),
+        manager.step_workers,
+        settings.stream_limit,
+        settings.handler_threads,
         "TLS" if credentials else "plaintext",
         f"{len(keys.keys)} API keys" if keys else "no API keys",
     )
-    return RideServer(server, bound, manager, health_servicer)
+    return RideServer(server, bound, manager, health_servicer, servicer)

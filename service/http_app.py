@@ -377,7 +377,13 @@ def create_app(
         fm = parse_meta(meta)
         frame = frame_from_parts(image.file.read(), fm)
         outcome = m.process(session_id, frame, owner=owner)
-        observe_frame(outcome.result, transport="http", dropped_before=outcome.dropped_before, metrics=metrics)
+        observe_frame(
+            outcome.result,
+            transport="http",
+            dropped_before=outcome.dropped_before,
+            queue_ms=outcome.queue_ms,
+            metrics=metrics,
+        )
         return JSONResponse(result_json(outcome, fm.depth_format, fm.mask_format))
 
     # ---- the dashboard's bundled route ---------------------------------------------------------

@@ -188,8 +188,14 @@ class FrameResultOut(BaseModel):
     alpha_obs: float | None
     scale_initialised: bool = Field(description="depth is all 0 until the first scale observation")
     flow_used: bool
-    timings_ms: dict[str, float]
+    timings_ms: dict[str, float] = Field(
+        description="ms per stage (render, match, pnp, reloc, prior, flow, calibrator, total = the step) "
+        "and queue: the frame's arrival to the start of its step"
+    )
     dropped_before: int
+    relocalized: bool = Field(description="this frame ran render + match + PnP against the map")
+    pose_source: str = Field(description="where T_cw came from: reloc | track | given | coarse")
+    cpu_ms: dict[str, float] = Field(description="thread CPU time per stage, ms (the keys of timings_ms but queue)")
     width: int
     height: int
     depth: EncodedOut = Field(description="png16 (uint16 mm PNG) or float32 (raw little-endian metres), 0 = invalid")
@@ -327,8 +333,11 @@ def result_json(
         "alpha_obs": _f(r.alpha_obs),
         "scale_initialised": r.scale_initialised,
         "flow_used": r.flow_used,
-        "timings_ms": {k: float(v) for k, v in r.timings_ms.items()},
+        "timings_ms": o.timings_ms,
         "dropped_before": o.dropped_before,
+        "relocalized": bool(r.relocalized),
+        "pose_source": r.pose_source,
+        "cpu_ms": {k: float(v) for k, v in r.cpu_ms.items()},
         "width": W,
         "height": H,
         "depth": {"format": fmt, "data": _b64(depth_bytes)},

@@ -13,7 +13,10 @@ Frames come from a TUM-layout sequence (``--seq``) or from a synthetic route gen
 a cache folder; the route is played forward and back (0 … n−1, n−2 … 1, …) so that the motion
 stays continuous, with timestamps k/F apart, and coarse poses = ground truth moved 5 cm / 2°.
 
-Reported: latency send → result (p50/p95/p99 over all results), achieved fps per session,
+Reported: latency send → result (p50/p95/p99 over all results) and, beside it, the server's own
+account of each frame: its queue wait (``timings_ms["queue"]``: arrival → start of its step) and
+its compute (``timings_ms["total"]``), the share of frames that were relocalized against the map
+(when the server reports it), achieved fps per session,
 rejections (RESOURCE_EXHAUSTED, with the server's retry hint: a rejected session waits for it,
 capped, and tries again until the run ends), other errors by status, and the server's resident
 memory sampled once a second through ``GetServerStats``.
@@ -86,6 +89,9 @@ class SessionRecord:
     late: int = 0
     unanswered: int = 0
     latency_ms: list[float] = field(default_factory=list)
+    queue_ms: list[float] = field(default_factory=list)  # the server's timings_ms["queue"]
+    compute_ms: list[float] = field(default_factory=list)  # the server's timings_ms["total"]
+    relocalized: list[bool] = field(default_factory=list)  # per result where the server says
     rejections: list[dict] = field(default_factory=list)  # {code, retry_after_ms, at_s}
     errors: list[dict] = field(default_factory=list)  # {code, details, at_s}
     streaming_s: float = 0.0
@@ -103,6 +109,9 @@ class SessionRecord:
             "streaming_s": self.streaming_s,
             "achieved_fps": self.results / self.streaming_s if self.streaming_s > 0 else 0.0,
             "latency_ms": _percentiles(lat),
+            "queue_ms": _percentiles(np.asarray(self.queue_ms)),
+            "compute_ms": _percentiles(np.asarray(self.compute_ms)),
+            "relocalized": _share(self.relocalized),
             "rejections": len(self.rejections),
             "errors": self.errors,
         }
@@ -118,6 +127,11 @@ def _percentiles(lat: np.ndarray) -> dict:
         "max": float(lat.max()),
         "n": int(lat.size),
     }
+
+
+def _share(flags: list[bool]) -> dict:
+    """``{"share", "n"}`` of the True flags; empty when there are none (an older server)."""
+    return {"share": float(np.mean(flags)), "n": len(flags)} if flags else {}
 
 
 def _run_session(
@@ -189,6 +203,12 @@ def _run_session(
             for msg in call:
                 res = result_from_proto(msg)
                 rec.latency_ms.append((time.perf_counter() - sent_at.pop(res.timestamp_ns)) * 1e3)
+                if "queue" in res.timings_ms:
+                    rec.queue_ms.append(res.timings_ms["queue"])
+                if "total" in res.timings_ms:
+                    rec.compute_ms.append(res.timings_ms["total"])
+                if res.relocalized is not None:
+                    rec.relocalized.append(res.relocalized)
                 rec.results += 1
                 rec.dropped += res.dropped_before
                 for _ in range(1 + res.dropped_before):
@@ -291,7 +311,9 @@ def run_loadtest(
     with make_client() as probe:
         stats1 = probe.server_stats()
 
-    lat = np.concatenate([np.asarray(r.latency_ms) for r in records]) if records else np.zeros(0)
+    def pooled(name: str) -> np.ndarray:
+        return np.concatenate([np.zeros(0)] + [np.asarray(getattr(r, name), np.float64) for r in records])
+
     per = [r.summary() for r in records]
     served = [p for p in per if p["session_id"] is not None]
     rss = [s["rss_bytes"] for s in samples] + [stats0["rss_bytes"], stats1["rss_bytes"]]
@@ -311,7 +333,10 @@ def run_loadtest(
             "grace_s": grace_s,
         },
         "wall_s": wall,
-        "latency_ms": _percentiles(lat),
+        "latency_ms": _percentiles(pooled("latency_ms")),
+        "queue_ms": _percentiles(pooled("queue_ms")),
+        "compute_ms": _percentiles(pooled("compute_ms")),
+        "relocalized": _share([x for r in records for x in r.relocalized]),
         "sessions_served": len(served),
         "achieved_fps": {
             "per_session": [p["achieved_fps"] for p in served],
@@ -367,6 +392,15 @@ def format_loadtest(res: dict) -> str:
             f"latency send->result: p50 {lat['p50']:.0f} ms, p95 {lat['p95']:.0f} ms, p99 {lat['p99']:.0f} ms "
             f"(max {lat['max']:.0f}, {lat['n']} results)"
         )
+    for name, key in (("server queue wait", "queue_ms"), ("server compute", "compute_ms")):
+        q = res.get(key) or {}
+        if q:
+            lines.append(
+                f"{name}: p50 {q['p50']:.0f} ms, p95 {q['p95']:.0f} ms, p99 {q['p99']:.0f} ms (max {q['max']:.0f})"
+            )
+    rl = res.get("relocalized") or {}
+    if rl:
+        lines.append(f"relocalized: {100 * rl['share']:.0f} % of {rl['n']} frames")
     lines.append(
         f"achieved fps per session: min {fps['min']:.2f}, mean {fps['mean']:.2f} "
         f"({res['sessions_served']} sessions served, total {fps['total']:.2f} fps)"

@@ -38,7 +38,7 @@ def _serve_parser() -> argparse.ArgumentParser:
         description="serve the streaming runtime over gRPC (and HTTP "
         "with --http-port); every setting is a key of ride.config (ride config show)",
     )
-    add_config_arguments(p, ("--prior", "--matcher", "--threads", "--second-pass") + SERVER_FLAGS)
+    add_config_arguments(p, ("--preset", "--prior", "--matcher", "--threads", "--second-pass") + SERVER_FLAGS)
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging (else server.log_level)")
     return p
 

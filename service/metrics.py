@@ -7,9 +7,10 @@ app's ``/metrics`` exposes it in the Prometheus text format:
     ride_frames_total{transport, status}                 processed frames by reloc status
     ride_frames_dropped_total{transport}                 frames dropped under DROP_STALE
     ride_stage_seconds{stage}                            histogram per pipeline stage (FrameResult.timings_ms)
+                                                         and stage="queue" (submit → start of the step)
     ride_sessions_live                                   live sessions (ACTIVE + DETACHED) of the tracked manager
-    ride_rejections_total{transport, reason}             too_many_sessions, queue_full, frame_dropped,
-                                                         upload_too_large, unauthenticated
+    ride_rejections_total{transport, reason}             too_many_sessions, too_many_streams, queue_full,
+                                                         frame_dropped, upload_too_large, unauthenticated
     ride_errors_total{transport, code}                   every error answered, by gRPC status name
 """
 
@@ -21,7 +22,7 @@ from typing import TYPE_CHECKING
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
-from service.errors import FrameDroppedError, QueueFullError, TooManySessionsError, status_of
+from service.errors import FrameDroppedError, QueueFullError, TooManySessionsError, TooManyStreamsError, status_of
 
 if TYPE_CHECKING:
     from ride.runtime.pipeline import FrameResult
@@ -82,15 +83,23 @@ def default_metrics() -> Metrics:
 
 
 def observe_frame(
-    result: FrameResult, *, transport: str, dropped_before: int = 0, metrics: Metrics | None = None
+    result: FrameResult,
+    *,
+    transport: str,
+    dropped_before: int = 0,
+    queue_ms: float | None = None,
+    metrics: Metrics | None = None,
 ) -> None:
-    """Count one processed frame and its stage timings (ms in the result, seconds in the histogram)."""
+    """Count one processed frame, its stage timings (ms in the result, seconds in the histogram)
+    and, when given, its wait before the step (stage ``queue``)."""
     m = metrics or default_metrics()
     m.frames.labels(transport, result.status.value).inc()
     if dropped_before:
         m.dropped.labels(transport).inc(dropped_before)
     for stage, ms in result.timings_ms.items():
         m.stage.labels(stage).observe(ms / 1e3)
+    if queue_ms is not None:
+        m.stage.labels("queue").observe(queue_ms / 1e3)
 
 
 def observe_error(error: BaseException, *, transport: str, metrics: Metrics | None = None) -> None:
@@ -99,6 +108,7 @@ def observe_error(error: BaseException, *, transport: str, metrics: Metrics | No
     m.errors.labels(transport, status_of(error).grpc).inc()
     reason = {
         TooManySessionsError: "too_many_sessions",
+        TooManyStreamsError: "too_many_streams",
         QueueFullError: "queue_full",
         FrameDroppedError: "frame_dropped",
     }.get(type(error))

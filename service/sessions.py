@@ -3,9 +3,12 @@
 A session is one route: its ``SessionState`` plus metadata (owner, options, counters). Its
 frames run strictly in order through a per-session FIFO of tickets: the thread that submitted a
 frame (a unary call) or the stream consuming it runs ``runtime.step`` once the ticket reaches the
-head, so different sessions step concurrently on different threads while one session never runs
-two steps at once. Limits raise ``service.errors`` exceptions; ``STATUS_TABLE`` maps them to
-status codes.
+head and one of ``step_workers`` compute slots is free, so one session never runs two steps at
+once and at most ``step_workers`` steps run at once across sessions (slots are granted in the
+order they were asked for: no session starves). Each outcome says how long its frame waited
+(``queue_ms``: submit → start of its step, session queue and compute slot together) and how long
+the step took (``compute_ms``). Limits raise ``service.errors`` exceptions; ``STATUS_TABLE``
+maps them to status codes.
 
 Lifecycle: ``create`` / ``resume_from_bytes`` → ACTIVE; a stream whose client goes away leaves
 the session DETACHED (its queued frames discarded) until ``resume`` by id; ``close`` ends it
@@ -31,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ride.config import usable_cpus
 from ride.runtime.pipeline import FrameResult, QueryFrame, Runtime, SessionState
 from service.codec import DepthEncoding
 from service.errors import (
@@ -89,11 +93,19 @@ class SessionInfo:
 
 @dataclass(frozen=True, slots=True)
 class FrameOutcome:
-    """One processed frame: the runtime's result and how many frames were dropped before it."""
+    """One processed frame: the runtime's result, how many frames were dropped before it, how
+    long it waited and how long its step took."""
 
     result: FrameResult
     dropped_before: int
     options: SessionOptions
+    queue_ms: float = 0.0  # submit → start of its step: the session's queue and a compute slot
+    compute_ms: float = 0.0  # the step itself (runtime.step, wall clock)
+
+    @property
+    def timings_ms(self) -> dict[str, float]:
+        """What the transports send as ``timings_ms``: the runtime's stages plus ``queue``."""
+        return {**{k: float(v) for k, v in self.result.timings_ms.items()}, "queue": float(self.queue_ms)}
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,6 +128,7 @@ class Snapshot:
 @dataclass(eq=False, slots=True)
 class _Ticket:
     frame: QueryFrame
+    submitted: float = field(default_factory=time.perf_counter)  # s, for queue_ms
     dropped: bool = False
     error: BaseException | None = None  # set when discarded (close, disconnect)
 
@@ -137,6 +150,32 @@ class _Session:
     cond: threading.Condition = field(default_factory=threading.Condition)
 
 
+class _ComputeSlots:
+    """At most ``n`` steps at once, granted first come first served: each request takes a number,
+    and the lowest waiting number gets the next free slot (so no session starves)."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self._cond = threading.Condition()
+        self._issued = 0  # numbers handed out
+        self._granted = 0  # numbers that got a slot (the next one to serve)
+        self._running = 0
+
+    def acquire(self) -> None:
+        with self._cond:
+            me = self._issued
+            self._issued += 1
+            self._cond.wait_for(lambda: self._granted == me and self._running < self.n)
+            self._granted += 1
+            self._running += 1
+            self._cond.notify_all()  # the next number may fit a free slot too
+
+    def release(self) -> None:
+        with self._cond:
+            self._running -= 1
+            self._cond.notify_all()
+
+
 @dataclass(frozen=True, slots=True)
 class _Tombstone:
     owner: str | None
@@ -152,6 +191,7 @@ class SessionManager:
         max_sessions: live (ACTIVE or DETACHED) sessions at once; more → TooManySessionsError.
         max_queued_frames: frames of one session waiting to start (PROCESS_ALL); more → QueueFullError.
         idle_timeout_s: a session unused this long, with nothing queued or running, is evicted.
+        step_workers: steps computed at once across sessions; 0 = the usable CPU cores.
         clock: seconds, monotonic; a fake one makes eviction testable.
         sweep_interval_s: how often the sweeper thread (``start``) evicts; default idle_timeout_s / 4.
     """
@@ -163,13 +203,14 @@ class SessionManager:
         max_sessions: int = 16,
         max_queued_frames: int = 4,
         idle_timeout_s: float = 300.0,
+        step_workers: int = 0,
         clock: Callable[[], float] = time.monotonic,
         sweep_interval_s: float | None = None,
     ):
-        if max_sessions < 1 or max_queued_frames < 1 or idle_timeout_s <= 0:
+        if max_sessions < 1 or max_queued_frames < 1 or idle_timeout_s <= 0 or step_workers < 0:
             raise ValueError(
                 f"max_sessions ({max_sessions}) and max_queued_frames ({max_queued_frames}) must be "
-                f">= 1 and idle_timeout_s ({idle_timeout_s}) > 0"
+                f">= 1, idle_timeout_s ({idle_timeout_s}) > 0 and step_workers ({step_workers}) >= 0"
             )
         self.runtime = runtime
         self.max_sessions = max_sessions
@@ -177,6 +218,8 @@ class SessionManager:
         self.idle_timeout_s = float(idle_timeout_s)
         self.clock = clock
         self.sweep_interval_s = sweep_interval_s or self.idle_timeout_s / 4
+        self.step_workers = step_workers or usable_cpus()
+        self._slots = _ComputeSlots(self.step_workers)
         self._lock = threading.Lock()
         self._sessions: dict[str, _Session] = {}
         self._tombstones: OrderedDict[str, _Tombstone] = OrderedDict()
@@ -441,7 +484,8 @@ class SessionManager:
         s.cond.notify_all()
 
     def _run(self, s: _Session, t: _Ticket) -> FrameOutcome:
-        """Wait for ``t`` to reach the head of its session's queue, then step it."""
+        """Wait for ``t`` to reach the head of its session's queue, then for a compute slot, then
+        step it. A session closed meanwhile runs no step (SessionClosedError)."""
         with s.cond:
             while not (t.dropped or t.error) and not (s.queue and s.queue[0] is t and not s.busy):
                 s.cond.wait()
@@ -455,22 +499,31 @@ class SessionManager:
             s.queue.popleft()
             s.busy = True
             s.cond.notify_all()  # room in the queue for a waiting stream
-            state, reported = s.state, s.dropped_pending
-        t0 = time.perf_counter()
+        self._slots.acquire()
         try:
-            result, new_state = self.runtime.step(t.frame, state)
-        except BaseException:
-            with s.cond:  # a rejected frame (InvalidInputError) leaves the state as it was
-                self._release(s)
-            raise
+            with s.cond:
+                if s.status is SessionStatus.CLOSED:  # closed while it waited for a slot
+                    self._release(s)
+                    raise SessionClosedError(f"session {s.session_id} was closed")
+                state, reported = s.state, s.dropped_pending
+            t0 = time.perf_counter()
+            try:
+                result, new_state = self.runtime.step(t.frame, state)
+            except BaseException:
+                with s.cond:  # a rejected frame (InvalidInputError) leaves the state as it was
+                    self._release(s)
+                raise
+            t1 = time.perf_counter()
+        finally:
+            self._slots.release()
         with s.cond:  # the new state is in place before the next ticket may start
-            dt = time.perf_counter() - t0
+            dt = t1 - t0
             s.step_s = (1 - STEP_EMA) * s.step_s + STEP_EMA * dt if s.step_s else dt
             if s.status is not SessionStatus.CLOSED:
                 s.state = new_state
                 s.dropped_pending -= reported
             self._release(s)
-        return FrameOutcome(result, reported, s.options)
+        return FrameOutcome(result, reported, s.options, queue_ms=(t0 - t.submitted) * 1e3, compute_ms=dt * 1e3)
 
     def _release(self, s: _Session) -> None:
         """End a step: the next ticket may start. Caller holds ``s.cond``."""

@@ -3,7 +3,7 @@ Decoding of untrusted fields goes through ``service.codec`` (InvalidInputError n
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -178,8 +178,11 @@ def outcome_to_proto(o: FrameOutcome) -> pb.FrameResult:
         alpha_global=r.alpha_global,
         scale_initialised=r.scale_initialised,
         flow_used=r.flow_used,
-        timings_ms=r.timings_ms,
+        timings_ms=o.timings_ms,
         dropped_before=o.dropped_before,
+        relocalized=bool(r.relocalized),
+        pose_source=r.pose_source,
+        cpu_ms=r.cpu_ms,
     )
     if r.alpha_obs is not None:
         msg.alpha_obs = r.alpha_obs
@@ -217,8 +220,11 @@ class RemoteResult:
     scale_initialised: bool
     alpha_obs: float | None
     flow_used: bool
-    timings_ms: dict[str, float]
+    timings_ms: dict[str, float]  # the stages, total (the step) and queue (arrival → step start)
     dropped_before: int
+    relocalized: bool | None = None  # None: the server did not say (it predates the field)
+    pose_source: str | None = None  # reloc | track | given | coarse; None from older servers
+    cpu_ms: dict[str, float] = field(default_factory=dict)  # thread CPU per stage, empty from older servers
 
 
 def result_from_proto(m: pb.FrameResult) -> RemoteResult:
@@ -250,4 +256,7 @@ def result_from_proto(m: pb.FrameResult) -> RemoteResult:
         flow_used=m.flow_used,
         timings_ms=dict(m.timings_ms),
         dropped_before=m.dropped_before,
+        relocalized=m.relocalized if m.HasField("relocalized") else None,
+        pose_source=m.pose_source or None,
+        cpu_ms=dict(m.cpu_ms),
     )

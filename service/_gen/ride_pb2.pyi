@@ -154,8 +154,15 @@ class PoseQuality(_message.Message):
     def __init__(self, n_matches: _Optional[int] = ..., n_inliers: _Optional[int] = ..., inlier_ratio: _Optional[float] = ..., reproj_err_px_mean: _Optional[float] = ..., covariance: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class FrameResult(_message.Message):
-    __slots__ = ("index", "timestamp_ns", "T_cw", "status", "message", "quality", "anchors_u", "anchors_v", "anchors_z", "anchors_reliability", "depth_encoding", "depth", "valid_mask", "width", "height", "alpha_global", "scale_initialised", "alpha_obs", "flow_used", "timings_ms", "dropped_before")
+    __slots__ = ("index", "timestamp_ns", "T_cw", "status", "message", "quality", "anchors_u", "anchors_v", "anchors_z", "anchors_reliability", "depth_encoding", "depth", "valid_mask", "width", "height", "alpha_global", "scale_initialised", "alpha_obs", "flow_used", "timings_ms", "dropped_before", "relocalized", "pose_source", "cpu_ms")
     class TimingsMsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    class CpuMsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
         VALUE_FIELD_NUMBER: _ClassVar[int]
@@ -183,6 +190,9 @@ class FrameResult(_message.Message):
     FLOW_USED_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_MS_FIELD_NUMBER: _ClassVar[int]
     DROPPED_BEFORE_FIELD_NUMBER: _ClassVar[int]
+    RELOCALIZED_FIELD_NUMBER: _ClassVar[int]
+    POSE_SOURCE_FIELD_NUMBER: _ClassVar[int]
+    CPU_MS_FIELD_NUMBER: _ClassVar[int]
     index: int
     timestamp_ns: int
     T_cw: _containers.RepeatedScalarFieldContainer[float]
@@ -204,7 +214,10 @@ class FrameResult(_message.Message):
     flow_used: bool
     timings_ms: _containers.ScalarMap[str, float]
     dropped_before: int
-    def __init__(self, index: _Optional[int] = ..., timestamp_ns: _Optional[int] = ..., T_cw: _Optional[_Iterable[float]] = ..., status: _Optional[_Union[FrameStatus, str]] = ..., message: _Optional[str] = ..., quality: _Optional[_Union[PoseQuality, _Mapping]] = ..., anchors_u: _Optional[_Iterable[float]] = ..., anchors_v: _Optional[_Iterable[float]] = ..., anchors_z: _Optional[_Iterable[float]] = ..., anchors_reliability: _Optional[_Iterable[float]] = ..., depth_encoding: _Optional[_Union[DepthEncoding, str]] = ..., depth: _Optional[bytes] = ..., valid_mask: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., alpha_global: _Optional[float] = ..., scale_initialised: _Optional[bool] = ..., alpha_obs: _Optional[float] = ..., flow_used: _Optional[bool] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., dropped_before: _Optional[int] = ...) -> None: ...
+    relocalized: bool
+    pose_source: str
+    cpu_ms: _containers.ScalarMap[str, float]
+    def __init__(self, index: _Optional[int] = ..., timestamp_ns: _Optional[int] = ..., T_cw: _Optional[_Iterable[float]] = ..., status: _Optional[_Union[FrameStatus, str]] = ..., message: _Optional[str] = ..., quality: _Optional[_Union[PoseQuality, _Mapping]] = ..., anchors_u: _Optional[_Iterable[float]] = ..., anchors_v: _Optional[_Iterable[float]] = ..., anchors_z: _Optional[_Iterable[float]] = ..., anchors_reliability: _Optional[_Iterable[float]] = ..., depth_encoding: _Optional[_Union[DepthEncoding, str]] = ..., depth: _Optional[bytes] = ..., valid_mask: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., alpha_global: _Optional[float] = ..., scale_initialised: _Optional[bool] = ..., alpha_obs: _Optional[float] = ..., flow_used: _Optional[bool] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., dropped_before: _Optional[int] = ..., relocalized: _Optional[bool] = ..., pose_source: _Optional[str] = ..., cpu_ms: _Optional[_Mapping[str, float]] = ...) -> None: ...
 
 class GetSessionRequest(_message.Message):
     __slots__ = ("session_id",)

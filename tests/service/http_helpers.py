@@ -83,7 +83,9 @@ def assert_result(js: dict, ref: FrameResult, *, tol_m: float = 0.0) -> None:
     assert np.array_equal(np.asarray(a["z"], np.float32), ref.anchors_z)
     assert np.array_equal(np.asarray(a["reliability"], np.float32), ref.anchors_reliability)
     assert js["alpha_global"] == ref.alpha_global and js["scale_initialised"] == ref.scale_initialised
-    assert set(js["timings_ms"]) == set(ref.timings_ms)
+    assert set(js["timings_ms"]) == set(ref.timings_ms) | {"queue"} and js["timings_ms"]["queue"] >= 0
+    assert js["relocalized"] == ref.relocalized and js["pose_source"] == ref.pose_source
+    assert set(js["cpu_ms"]) == set(ref.cpu_ms)  # CPU time differs run to run; the stages do not
     if ref.quality is not None:
         cov = np.asarray([np.nan if x is None else x for x in js["quality"]["covariance"]]).reshape(6, 6)
         assert np.array_equal(cov, np.asarray(ref.quality.covariance), equal_nan=True)

@@ -71,7 +71,9 @@ def test_stream_equals_direct_steps_in_order(client, seq, frames, reference, sam
     assert [r.timestamp_ns for r in results] == [f.timestamp_ns for f in frames]
     for r, ref in zip(results, reference):
         same(r, ref)
-        assert r.dropped_before == 0 and r.timings_ms.keys() == ref.timings_ms.keys()
+        assert r.dropped_before == 0 and r.timings_ms.keys() == ref.timings_ms.keys() | {"queue"}
+        assert r.timings_ms["queue"] >= 0 and r.relocalized == ref.relocalized and r.pose_source == ref.pose_source
+        assert r.cpu_ms.keys() == ref.cpu_ms.keys()
     assert results[-1].quality is not None and results[-1].quality.covariance.shape == (6, 6)
     assert np.array_equal(results[-1].quality.covariance, reference[-1].quality.covariance)
     info = client.get_session(sid)

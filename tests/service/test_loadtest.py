@@ -46,6 +46,7 @@ def test_loadtest_cli_reports_latency_fps_rejections_and_memory(server, seq, tmp
     printed = capsys.readouterr().out
     assert rc == 0, printed
     assert "latency send->result: p50" in printed and "server RSS" in printed
+    assert "server queue wait: p50" in printed and "server compute: p50" in printed and "relocalized: " in printed
     res = json.loads(out.read_text())
     assert res["config"]["sessions"] == 2 and res["config"]["frame_size"] == [seq.camera.width, seq.camera.height]
     assert res["errors"] == {"total": 0, "codes": {}, "hung_sessions": []}
@@ -59,6 +60,13 @@ def test_loadtest_cli_reports_latency_fps_rejections_and_memory(server, seq, tmp
     assert 0.5 < served["achieved_fps"] < 3.5 and served["late"] <= served["sent"]
     lat = res["latency_ms"]
     assert 0 < lat["p50"] <= lat["p95"] <= lat["p99"] <= lat["max"] and lat["n"] == served["results"]
+    # the server's own account of each frame: its wait before the step and the step itself
+    q, comp = res["queue_ms"], res["compute_ms"]
+    assert 0 <= q["p50"] <= q["p95"] <= q["p99"] <= q["max"] and q["n"] == served["results"]
+    assert 0 < comp["p50"] <= comp["p95"] <= comp["p99"] <= comp["max"] and comp["n"] == served["results"]
+    assert comp["p50"] < lat["p50"]  # send → result also counts the transfers and the wait
+    assert res["relocalized"]["n"] == served["results"] and 0 <= res["relocalized"]["share"] <= 1
+    assert served["queue_ms"]["n"] == served["compute_ms"]["n"] == served["results"]
     assert res["server"]["rss_mb_max"] > 50 and res["server"]["sessions_live_max"] == 1
     assert res["server"]["sessions_live_end"] == 0  # the load test closed what it opened
     assert res["load_average"]["max_1min"] >= 0 and "environment" in res

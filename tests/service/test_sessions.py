@@ -222,3 +222,104 @@ def test_stream_waits_for_room_instead_of_failing(gated, seq, frames, reference,
         same(o.result, ref)
     stream.close(detach=False)
     assert m.get(sid).status is SessionStatus.ACTIVE
+
+
+class _Overlap:
+    """A runtime wrapper that counts the steps running at once and records the order they start
+    (by frame timestamp)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.maps, self.identity, self.check_state = inner.maps, inner.identity, inner.check_state
+        self._lock = threading.Lock()
+        self.active = self.max_active = 0
+        self.started: list[int] = []
+
+    def new_session(self, *args):
+        return self.inner.new_session(*args)
+
+    def step(self, frame, state):
+        with self._lock:
+            self.active += 1
+            self.max_active = max(self.max_active, self.active)
+            self.started.append(frame.timestamp_ns)
+        try:
+            return self.inner.step(frame, state)
+        finally:
+            with self._lock:
+                self.active -= 1
+
+
+def _wait_slot_requests(m, n: int, timeout_s: float = 30.0) -> None:
+    """Until ``n`` steps have asked for a compute slot (running or waiting)."""
+    deadline = time.monotonic() + timeout_s
+    while m._slots._issued < n:
+        assert time.monotonic() < deadline, f"{m._slots._issued} < {n} slot requests"
+        time.sleep(0.005)
+
+
+def test_one_step_worker_never_steps_two_sessions_at_once_and_reports_the_wait(gated, seq, frames, reference, same):
+    probe = _Overlap(gated)
+    m = SessionManager(probe, step_workers=1)
+    assert m.step_workers == 1
+    a, b = _create(m, seq), _create(m, seq)
+    gated.gate.clear()
+    ta, ba = _in_thread(m.process, a, frames[0])
+    gated.wait_entered(1)
+    tb, bb = _in_thread(m.process, b, frames[0])
+    _wait_slot_requests(m, 2)
+    time.sleep(0.3)
+    assert gated.entered == 1  # b is at the head of its session but waits for the compute slot
+    gated.gate.set()
+    ta.join(60), tb.join(60)
+    oa, ob = ba["result"], bb["result"]
+    same(oa.result, reference[0]), same(ob.result, reference[0])
+    assert ob.queue_ms >= 300 and oa.queue_ms < ob.queue_ms  # b waited for a's whole step
+    assert oa.compute_ms >= 300 and ob.compute_ms > 0  # a's step includes the time it was held
+    assert ob.timings_ms["queue"] == ob.queue_ms and ob.timings_ms["total"] == ob.result.timings_ms["total"]
+    # the rest of both routes at once, from two threads: still one step at a time, same results
+    outs: dict[str, list] = {a: [], b: []}
+    threads = [_in_thread(lambda s=s: [outs[s].append(m.process(s, f)) for f in frames[1:4]])[0] for s in (a, b)]
+    for t in threads:
+        t.join(120)
+    assert probe.max_active == 1
+    for s in (a, b):
+        for o, ref in zip(outs[s], reference[1:4]):
+            same(o.result, ref)
+            assert o.queue_ms >= 0 and o.compute_ms > 0
+
+
+def test_step_workers_bound_concurrent_steps_and_grant_slots_in_arrival_order(gated, seq, frames):
+    probe = _Overlap(gated)
+    m = SessionManager(probe, step_workers=2)
+    a, b, c = _create(m, seq), _create(m, seq), _create(m, seq)
+    gated.gate.clear()
+    threads = [_in_thread(m.process, a, frames[0]), _in_thread(m.process, b, frames[1])]
+    gated.wait_entered(2)  # two slots: both step at once
+    threads.append(_in_thread(m.process, c, frames[2]))
+    _wait_slot_requests(m, 3)
+    threads.append(_in_thread(m.process, a, frames[3]))  # a's next frame asks after c
+    time.sleep(0.2)
+    assert gated.entered == 2 and probe.active == 2
+    gated.gate.set()
+    for t, box in threads:
+        t.join(60)
+        assert "result" in box, box
+    assert probe.max_active == 2
+    assert probe.started[2:] == [frames[2].timestamp_ns, frames[3].timestamp_ns]  # first come, first served
+
+
+def test_a_session_closed_while_its_frame_waits_for_a_slot_runs_no_step(gated, seq, frames):
+    m = SessionManager(gated, step_workers=1)
+    a, b = _create(m, seq), _create(m, seq)
+    gated.gate.clear()
+    ta, ba = _in_thread(m.process, a, frames[0])
+    gated.wait_entered(1)
+    tb, bb = _in_thread(m.process, b, frames[0])
+    _wait_slot_requests(m, 2)
+    m.close(b)
+    gated.gate.set()
+    ta.join(60), tb.join(60)
+    assert "result" in ba and isinstance(bb["error"], SessionClosedError)
+    assert gated.entered == 1  # b's frame never stepped
+    assert m.process(a, frames[1]).result.index == 1  # the slot was given back
