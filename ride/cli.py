@@ -242,45 +242,84 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     return _emit(format_table(result), result, a.json)
 
 
-def _cmd_bench_pipeline(a: argparse.Namespace) -> int:
-    from dataclasses import replace
+def _bench_config(spec: str, a: argparse.Namespace) -> tuple[str, dict, object]:
+    """A ``--config`` SPEC of ``ride bench pipeline``, ``[LABEL=]SOURCE[,KEY=VALUE...]``: its
+    label, what it was made of, and its ``PipelineSettings``. SOURCE is a preset
+    (``ride.config.PRESETS``) or a TOML file; KEY=VALUE are ``--set`` overrides (a part without
+    ``=`` continues the previous value, so list values keep their commas). The command's --set
+    and flags apply to every configuration: defaults < preset < file < env < --set < the SPEC's
+    overrides < flags."""
+    from ride.config import PRESETS, config_from_args
 
-    from ride.bench.pipeline import bench_pipeline, format_pipeline_table
+    head, *parts = spec.split(",")
+    label, sep, source = head.partition("=")
+    if not sep:
+        label, source = spec, head
+    label, source = label.strip(), source.strip()
+    overrides: list[str] = []
+    for part in parts:
+        if "=" in part:
+            overrides.append(part.strip())
+        elif overrides:
+            overrides[-1] += "," + part
+        else:
+            raise ConfigError(f"--config {spec!r}: {part!r} is no KEY=VALUE (SPEC is [LABEL=]SOURCE[,KEY=VALUE...])")
+    if not label or not source:
+        raise ConfigError(f"--config {spec!r}: SPEC is [LABEL=]SOURCE[,KEY=VALUE...] with a label and a source")
+    is_preset = source in PRESETS
+    if not is_preset and not Path(source).is_file():
+        from ride.hints import unknown_name
+
+        if source.endswith(".toml") or "/" in source:
+            raise ConfigError(f"--config {spec!r}: no TOML file {source!r}")
+        raise ConfigError(f"--config {spec!r}: {unknown_name('preset', source, PRESETS)} and no TOML file of that name")
+    ns = argparse.Namespace(**vars(a))
+    ns.config = None if is_preset else source
+    ns.ride_config_set = [*a.ride_config_set, *([f"pipeline.preset={source}"] if is_preset else []), *overrides]
+    try:
+        pipeline = config_from_args(ns).pipeline
+    except ConfigError as e:
+        raise ConfigError(f"--config {spec!r}: {e}") from None
+    made_of = {"spec": spec, "source": source, "source_kind": "preset" if is_preset else "file", "overrides": overrides}
+    return label, made_of, pipeline
+
+
+def _cmd_bench_pipeline(a: argparse.Namespace) -> int:
+    from ride.bench.pipeline import bench_pipeline, format_comparison, format_pipeline_table, pipeline_ratios
     from ride.config import config_from_args
     from ride.data.sequence import Sequence
     from ride.records import environment
     from ride.render.ply import read_ply
 
-    pipeline = config_from_args(a).pipeline
+    # every SPEC is resolved before anything runs, so a bad one costs no benchmark time
+    configs: dict[str, tuple[dict, object]] = {}
+    for spec in a.bench_configs or []:
+        label, made_of, pipeline = _bench_config(spec, a)
+        if label in configs:
+            raise ConfigError(f"--config {spec!r}: the label {label!r} is taken (name it: LABEL=SOURCE,...)")
+        configs[label] = (made_of, pipeline)
+    if not configs:  # the command's own configuration ($RIDE_CONFIG, --set, flags)
+        pipeline = config_from_args(argparse.Namespace(**{**vars(a), "config": None})).pipeline
+        configs[pipeline.preset] = ({"spec": None}, pipeline)
     seq = Sequence(a.seq)
     frames = list(range(0, len(seq), a.every))[: a.frames]
+    if len(frames) <= a.warmup:
+        raise ConfigError(
+            f"{len(frames)} frames leave none to time after --warmup {a.warmup}: more --frames or less --every"
+        )
     gmap = read_ply(a.map)
-    budgets = a.xfeat_top_k or [pipeline.matching.xfeat_top_k]
-    passes = list(dict.fromkeys(a.passes or [2 if pipeline.localizer.second_pass else 1]))
+    env = environment()
     runs = {}
-    # one process, one after the other, same frames: the first variant is the baseline
-    for k in budgets:
-        for n in passes:
-            variant = pipeline.model_copy(
-                update={
-                    "matching": replace(pipeline.matching, xfeat_top_k=k),
-                    "localizer": replace(pipeline.localizer, second_pass=n == 2),
-                }
-            )
-            res = bench_pipeline(seq, gmap, pipeline=variant, frames=frames, warmup=a.warmup)
-            res.update({"seq": a.seq, "map": a.map, "environment": environment(), "xfeat_top_k": k, "reloc_passes": n})
-            key = "/".join(([str(k)] if k is not None else []) + ([f"{n}pass"] if passes != [1] else []))
-            runs[key or "default"] = res
+    # one process, one after the other, same frames: the first configuration is the baseline
+    for label, (made_of, pipeline) in configs.items():
+        res = bench_pipeline(seq, gmap, pipeline=pipeline, frames=frames, warmup=a.warmup)
+        res.update({"label": label, "config": made_of, "seq": a.seq, "map": a.map, "environment": env})
+        runs[label] = res
     if len(runs) == 1:
         return _emit(format_pipeline_table(res), res, a.json)
     first = next(iter(runs))
-    base = runs[first]["timings_ms"]["total"]["median"]
-    text = "\n\n".join(
-        f"xfeat_top_k {r['xfeat_top_k']}, {r['reloc_passes']} reloc pass(es):\n{format_pipeline_table(r)}\n"
-        f"total median / baseline ({first}): {r['timings_ms']['total']['median'] / base:.3f}"
-        for k, r in runs.items()
-    )
-    return _emit(text, {"variants": runs, "baseline": first}, a.json)
+    ratios = pipeline_ratios(runs, first)
+    return _emit(format_comparison(runs, first, ratios), {"configs": runs, "baseline": first, "ratios": ratios}, a.json)
 
 
 def _cmd_bench_prior(a: argparse.Namespace) -> int:
@@ -376,32 +415,29 @@ def build_parser(plugins: Mapping[tuple[str, ...], Command | Exception] | None =
     br.add_argument("--quick", action="store_true", help="one small case (smoke run)")
     br.add_argument("--json")
     br.set_defaults(fn=_cmd_bench_render)
-    bp = bn.add_parser("pipeline", help="the streaming runtime per frame: stages, cold start, memory")
+    bp = bn.add_parser(
+        "pipeline",
+        help="the streaming runtime per frame: stages (wall and CPU), cold start, memory; named configurations",
+        conflict_handler="resolve",  # its --config is the repeatable SPEC below, not the one TOML file
+    )
     bp.add_argument("seq", help="a TUM-layout sequence with poses and depth")
     bp.add_argument("--map", required=True)
     bp.add_argument("--frames", type=int, default=40)
     bp.add_argument("--every", type=int, default=1)
     bp.add_argument("--warmup", type=int, default=3)
-    bp.add_argument(
-        "--xfeat-top-k",
-        type=int,
-        nargs="+",
-        default=None,
-        help="XFeat keypoint budgets to run one after the other (the first is the baseline of the "
-        "ratios); default: the configuration's (pipeline.matching.xfeat_top_k)",
-    )
-    bp.add_argument(
-        "--passes",
-        type=int,
-        nargs="+",
-        choices=(1, 2),
-        default=None,
-        help="relocalization passes to run one after the other (2 = render again at the refined pose "
-        "and re-match); with --xfeat-top-k, every budget with every pass count; default: the "
-        "configuration's (pipeline.localizer.second_pass)",
-    )
     bp.add_argument("--json")
     add_config_arguments(bp, ("--prior", "--matcher", "--threads"))
+    bp.add_argument(
+        "--config",
+        dest="bench_configs",
+        action="append",
+        metavar="SPEC",
+        help="a configuration to run, [LABEL=]SOURCE[,KEY=VALUE...]: SOURCE a preset (realtime, paper) or "
+        "a TOML file, KEY=VALUE --set-style overrides, e.g. --config paper --config realtime --config "
+        "rt4=realtime,pipeline.tracking.reloc_interval=4; repeatable: one after the other on the same "
+        "frames, ratios against the first; --set and the flags apply to each; default: the "
+        "configuration of $RIDE_CONFIG, --set and the flags",
+    )
     bp.set_defaults(fn=_cmd_bench_pipeline)
     bq = bn.add_parser("prior", help="prior backends per frame, interleaved on the same frames")
     bq.add_argument("seq", help="a TUM-layout sequence (with depth, for a simulated prior)")

@@ -29,6 +29,8 @@ def environment() -> dict:
     return {
         "machine": platform.machine(),
         "processor": platform.processor(),
+        "cpu_model": _cpu_model(),
+        "cpu_isa": _cpu_isa(),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "numpy": np.__version__,
@@ -37,6 +39,30 @@ def environment() -> dict:
         "git_sha": sha,
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
+
+
+def _cpuinfo() -> dict[str, str]:
+    """The first processor's fields of /proc/cpuinfo (Linux; empty elsewhere)."""
+    out: dict[str, str] = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if not line.strip():
+                break
+            key, _, value = line.partition(":")
+            out[key.strip()] = value.strip()
+    except OSError:
+        pass
+    return out
+
+
+def _cpu_model() -> str | None:
+    return _cpuinfo().get("model name")
+
+
+def _cpu_isa() -> list[str]:
+    """The vector extensions that decide kernel speed and int8 exactness (AVX2, AVX-512, VNNI)."""
+    flags = set(_cpuinfo().get("flags", "").split())
+    return sorted(f for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8") if f in flags)
 
 
 def rss_bytes() -> int:

@@ -130,8 +130,10 @@ def test_depth_eval_json(tiny_seq, tmp_path):
 
 
 def test_reloc_eval_and_bench_pipeline_take_the_xfeat_budget(tiny_seq, tmp_path, capsys):
-    """--xfeat-top-k reaches the matcher: ride reloc eval records it, ride bench pipeline runs one
-    budget after the other in one process with the first as the baseline of the ratio."""
+    """--xfeat-top-k reaches the matcher: ride reloc eval records it; ride bench pipeline runs one
+    budget (and one pass count) after the other in one process as --config SPECs
+    (pipeline.matching.xfeat_top_k=K, pipeline.localizer.second_pass=true), the first as the
+    baseline of the ratios."""
     path = tmp_path / "reloc.json"
     assert (
         main(
@@ -237,44 +239,72 @@ def test_reloc_eval_and_bench_pipeline_take_the_xfeat_budget(tiny_seq, tmp_path,
     assert json.loads(path.read_text())["config"]["reloc_second_pass"] is None
 
     bench = ["bench", "pipeline", str(tiny_seq), "--map", str(tiny_seq / "map.ply"), "--prior", "simulated"]
-    bench += ["--frames", "3", "--every", "3", "--warmup", "1"]  # the same frames for every variant
+    bench += ["--frames", "3", "--every", "3", "--warmup", "1"]  # the same frames for every configuration
     path = tmp_path / "bench.json"
-    assert (
-        main(
-            bench
-            + [
-                "--xfeat-top-k",
-                "40",
-                "2048",
-                "--json",
-                str(path),
-            ]
-        )
-        == 0
-    )
+    # the paper preset relocalizes every frame, so each timed frame's anchors come from the budget
+    budgets = ["--config", "40=paper,pipeline.matching.xfeat_top_k=40"]
+    budgets += ["--config", "2048=paper,pipeline.matching.xfeat_top_k=2048"]
+    assert main(bench + budgets + ["--json", str(path)]) == 0
     b = json.loads(path.read_text())
-    assert b["baseline"] == "40" and set(b["variants"]) == {"40", "2048"}
-    few, many = (b["variants"][k]["accuracy"]["anchors_mean"] for k in ("40", "2048"))
+    assert b["baseline"] == "40" and list(b["configs"]) == ["40", "2048"]
+    assert [v["xfeat_top_k"] for v in b["configs"].values()] == [40, 2048]
+    few, many = (b["configs"][k]["accuracy"]["anchors_mean"] for k in ("40", "2048"))
     assert few <= 40 < many
-    assert all(v["timings_ms"]["total"]["median"] > 0 for v in b["variants"].values())
-    assert "total median / baseline (40)" in capsys.readouterr().out
+    assert all(v["timings_ms"]["total"]["median"] > 0 for v in b["configs"].values())
+    assert "/ 40:" in capsys.readouterr().out
 
-    assert (
-        main(
-            bench
-            + [
-                "--passes",
-                "1",
-                "2",
-                "--json",
-                str(path),
-            ]
-        )
-        == 0
-    )
+    passes = ["--config", "1pass=paper", "--config", "2pass=paper,pipeline.localizer.second_pass=true"]
+    assert main(bench + passes + ["--json", str(path)]) == 0
     b = json.loads(path.read_text())
-    assert b["baseline"] == "1pass" and [v["reloc_passes"] for v in b["variants"].values()] == [1, 2]
-    assert [v["reloc_second_pass"] for v in b["variants"].values()] == [False, True]  # what the Runtime ran with
+    assert b["baseline"] == "1pass" and list(b["configs"]) == ["1pass", "2pass"]
+    assert [v["reloc_second_pass"] for v in b["configs"].values()] == [False, True]  # what the Runtime ran with
+
+
+def test_bench_pipeline_runs_named_configurations_with_cpu(tiny_seq, tmp_path, capsys):
+    """ride bench pipeline --config SPEC...: each configuration on the same frames, process CPU per
+    frame and per stage, the share relocalized, ratios against the first; a bad SPEC exits 2
+    naming it before anything runs."""
+    bench = ["bench", "pipeline", str(tiny_seq), "--map", str(tiny_seq / "map.ply"), "--prior", "simulated"]
+    bench += ["--frames", "4", "--every", "2", "--warmup", "1"]
+    toml = tmp_path / "serial.toml"
+    toml.write_text('[pipeline]\npreset = "paper"\noverlap = false\n')
+    path = tmp_path / "bench.json"
+    specs = ["--config", "realtime", "--config", f"serial={toml},pipeline.localizer.render_scale=0.5"]
+    assert main(bench + specs + ["--json", str(path)]) == 0
+    b = json.loads(path.read_text())
+    assert b["baseline"] == "realtime" and list(b["configs"]) == ["realtime", "serial"] == list(b["ratios"])
+    assert b["ratios"]["realtime"] == {"total_median": 1.0, "total_p95": 1.0, "cpu_ms_per_frame": 1.0}
+    for label, r in b["configs"].items():
+        assert 0 < r["cpu_ms_per_frame"] < float("inf"), label
+        assert r["timed_frames"] == 3 and r["timings_ms"]["total"]["n"] == 3
+        assert set(r["cpu_ms"]["total"]) == {"median", "p95", "n"} and r["cpu_ms"]["total"]["median"] > 0
+        assert 0 <= r["relocalized_share"] <= 1 and sum(r["pose_sources"].values()) == 3
+        assert r["memory"]["session_state_bytes"] > 0
+        assert all(0 < v < float("inf") for v in b["ratios"][label].values())
+    rt, serial = b["configs"]["realtime"], b["configs"]["serial"]
+    assert rt["preset"] == "realtime" and rt["overlap"] is True and set(rt["cpu_ms"]) == {"total"}
+    assert serial["preset"] == "paper" and serial["overlap"] is False and serial["config"]["source_kind"] == "file"
+    assert serial["relocalized_share"] == 1.0 and serial["timings_ms"]["reloc"]["n"] == 3
+    assert {"reloc", "prior", "flow", "calibrator"} <= set(serial["cpu_ms"])  # per stage: overlap off
+    assert "track" not in serial["timings_ms"]
+    out = capsys.readouterr().out
+    assert "CPU median ms" in out and "CPU ms/frame" in out and "/ realtime:" in out
+
+    # one configuration: its result as before, with the CPU numbers
+    assert main(bench + ["--config", "paper", "--json", str(path)]) == 0
+    one = json.loads(path.read_text())
+    assert "configs" not in one and one["label"] == "paper" and one["relocalized_share"] == 1.0
+    assert one["cpu_ms_per_frame"] > 0 and "CPU" in capsys.readouterr().out
+
+    for spec, named in (
+        ("nope", "unknown preset 'nope'"),
+        ("realtime,pipeline.tracking.nope=3", "pipeline.tracking.nope"),
+        ("realtime,reloc_interval", "'reloc_interval' is no KEY=VALUE"),
+        (str(tmp_path / "absent.toml"), "no TOML file"),
+    ):
+        assert main(bench + ["--config", "paper", "--config", spec]) == 2
+        err = capsys.readouterr().err
+        assert f"--config {spec!r}" in err and named in err, err
 
 
 def test_bench_prior_interleaves_specs_against_the_first(tiny_seq, tmp_path, capsys):

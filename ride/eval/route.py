@@ -15,7 +15,7 @@ from ride.eval.reloc_eval import perturb_pose
 from ride.geometry import pose_error
 from ride.runtime.pipeline import FrameResult, QueryFrame, Runtime, SessionState
 
-STAGES = ("render", "match", "pnp", "reloc", "prior", "flow", "calibrator", "total")
+STAGES = ("render", "match", "pnp", "reloc", "track", "prior", "flow", "calibrator", "total")
 VALID_DEPTH_M = (0.3, 20.0)
 
 
@@ -38,7 +38,9 @@ def depth_metrics(depth: np.ndarray, valid: np.ndarray, depth_gt: np.ndarray) ->
 
 def frame_record(i: int, res, T_gt: np.ndarray, depth_gt: np.ndarray) -> dict:
     """One frame's record: pose error against ``T_gt``, anchors, depth metrics against
-    ``depth_gt``, timings. ``res`` is a FrameResult, from the runtime or decoded off the wire."""
+    ``depth_gt``, timings (wall and process CPU ms), whether the frame relocalized and where its
+    pose came from. ``res`` is a FrameResult, from the runtime or decoded off the wire (which may
+    lack ``cpu_ms``, ``relocalized`` and ``pose_source``: the FrameResult defaults stand in)."""
     t_err, r_err = pose_error(res.T_cw, T_gt)
     return {
         "index": int(i),
@@ -50,6 +52,9 @@ def frame_record(i: int, res, T_gt: np.ndarray, depth_gt: np.ndarray) -> dict:
         "flow_used": res.flow_used,
         **depth_metrics(res.depth, res.valid, depth_gt),
         "timings_ms": res.timings_ms,
+        "cpu_ms": dict(getattr(res, "cpu_ms", None) or {}),
+        "relocalized": bool(getattr(res, "relocalized", True)),
+        "pose_source": str(getattr(res, "pose_source", "reloc")),
     }
 
 
@@ -101,12 +106,14 @@ def summarise(records: list[dict]) -> dict:
     return out
 
 
-def stage_stats(records: list[dict], skip: int = 0) -> dict:
-    """{stage: {median, p95}} over the records after the first ``skip``."""
-    rows = records[skip:]
+def stage_stats(records: list[dict], skip: int = 0, key: str = "timings_ms") -> dict:
+    """{stage: {median, p95, n}} of ``key`` (``timings_ms``: wall ms, ``cpu_ms``: process CPU ms)
+    over the records after the first ``skip``; n = the frames that ran the stage (reloc stages
+    run only on frames that relocalize, track only on tracked ones)."""
+    rows = [r.get(key) or {} for r in records[skip:]]
     out = {}
     for s in STAGES:
-        v = [r["timings_ms"][s] for r in rows if s in r["timings_ms"]]
+        v = [r[s] for r in rows if s in r]
         if v:
-            out[s] = {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
+            out[s] = {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "n": len(v)}
     return out

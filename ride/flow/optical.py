@@ -109,7 +109,7 @@ def in_bounds(flow: np.ndarray) -> np.ndarray:
     return (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _warp_kernel(xs, flow, out):  # xs [C, h, w] f32, flow [h, w, 2] f32, out [C, h, w] f32
     C, h, w = xs.shape
     for i in nb.prange(h):

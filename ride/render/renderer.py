@@ -67,7 +67,7 @@ class RenderOutput:
     n_visible: int  # Gaussians that survived culling and touched the image
 
 
-@nb.njit(cache=True, parallel=True, fastmath=True)
+@nb.njit(cache=True, parallel=True, fastmath=True, nogil=True)
 def _project(
     means,
     cov3d,
@@ -157,7 +157,7 @@ def _project(
             out_rgb[i, c] = max(0.0, sh_colour(sh[i], dx * nrm, dy * nrm, dz * nrm, c) + 0.5)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _depth_order(vis, depth):
     """Indices ``vis`` sorted by ``depth`` (all > 0), stable: an LSD radix sort on the float32
     bit patterns (positive IEEE floats order like their bits), 3 passes of 11 bits."""
@@ -188,7 +188,7 @@ def _depth_order(vis, depth):
 _BIN_CHUNKS = 8  # binning runs over this many slices of the depth order in parallel
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _bin(order, box, tile, n_tx, n_ty):
     """Tile lists from depth-ordered visible Gaussians. Returns (offsets [n_tiles+1], ids).
 
@@ -225,7 +225,7 @@ def _bin(order, box, tile, n_tx, n_ty):
     return offsets, ids
 
 
-@nb.njit(cache=True, parallel=True, fastmath=True)
+@nb.njit(cache=True, parallel=True, fastmath=True, nogil=True)
 def _rasterise(
     offsets,
     ids,

@@ -42,7 +42,7 @@ def sh_basis(dirs: np.ndarray, degree: int) -> np.ndarray:
     return np.stack(out, axis=1)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", nogil=True)
 def sh_colour(sh: np.ndarray, x: float, y: float, z: float, c: int) -> float:
     """Colour channel c of one Gaussian's SH coefficients sh [K, 3] at unit direction (x, y, z),
     before the +0.5 offset and clamping."""

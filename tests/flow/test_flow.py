@@ -338,3 +338,37 @@ class TestICL:
         assert np.median(np.abs(b_true[valid]).sum(axis=1)) > 3.0  # the pair really moves
         assert np.median(np.linalg.norm(b - b_true, axis=2)[valid]) < 1.0
         assert np.median(np.linalg.norm(b + b_true, axis=2)[valid]) > 3.0
+
+
+def test_kernel_releases_the_gil():
+    from ride.flow import optical
+
+    assert optical._warp_kernel.targetoptions.get("nogil") is True
+
+
+def test_two_threads_compute_what_one_computes(photo):
+    """compute_flow from two threads at once (DIS per thread, the warp kernel without the GIL)
+    gives each exactly its serial result."""
+    import threading
+
+    M = [np.float32([[1, 0, dx], [0, 1, dy]]) for dx, dy in ((3.0, -2.0), (-1.5, 2.5))]
+    pairs = [(cv2.warpAffine(photo, m, (photo.shape[1], photo.shape[0])), photo) for m in M]
+    serial = [compute_flow(a, b) for a, b in pairs]
+    out: dict[int, list] = {0: [], 1: []}
+    barrier = threading.Barrier(2)
+
+    def worker(k):
+        barrier.wait()
+        for _ in range(5):
+            out[k].append(compute_flow(*pairs[k]))
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for k in range(2):
+        assert len(out[k]) == 5
+        for got in out[k]:
+            for f in dataclasses.fields(FlowResult):
+                assert getattr(got, f.name).tobytes() == getattr(serial[k], f.name).tobytes(), f.name

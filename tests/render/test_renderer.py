@@ -151,3 +151,43 @@ class TestInputs:
     def test_bad_config(self):
         with pytest.raises(ConfigError, match="near_m"):
             RenderConfig(near_m=0)
+
+
+class TestConcurrency:
+    def test_kernels_release_the_gil(self):
+        from ride.render import renderer
+
+        for kernel in (renderer._project, renderer._depth_order, renderer._bin, renderer._rasterise):
+            assert kernel.targetoptions.get("nogil") is True, kernel.__name__
+
+    def test_two_threads_render_what_one_renders(self):
+        """The kernels release the GIL (nogil), so two sessions' renders run at once in numba's
+        threading layer; each gets the serial render byte for byte."""
+        import threading
+
+        import numba
+
+        gmap = random_scene(3000, 2, seed=11)
+        K = make_K(120.0, 120.0, 79.5, 59.5)
+        poses = [make_pose(np.eye(3), [0.03 * k, -0.01 * k, 0.05]) for k in range(2)]
+        serial = [render(gmap, T, K, 160, 120) for T in poses]
+        assert numba.threading_layer() in ("omp", "tbb")  # workqueue is not safe for concurrent launches
+        out: dict[int, list] = {0: [], 1: []}
+        barrier = threading.Barrier(2)
+
+        def worker(k):
+            barrier.wait()
+            for _ in range(6):
+                out[k].append(render(gmap, poses[k], K, 160, 120))
+
+        threads = [threading.Thread(target=worker, args=(k,)) for k in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        for k in range(2):
+            assert len(out[k]) == 6
+            for got in out[k]:
+                for name in ("rgb", "depth", "alpha"):
+                    assert getattr(got, name).tobytes() == getattr(serial[k], name).tobytes(), name
+                assert got.n_visible == serial[k].n_visible
