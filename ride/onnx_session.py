@@ -20,6 +20,12 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def no_spinning(opts) -> None:
+    """Intra-op worker threads sleep between runs instead of spinning: a replica runs several
+    sessions and other stages beside each graph, and a spinning pool burns the cores they need."""
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+
+
 def open_session(onnx_path: Path, providers: tuple[str, ...], intra_op_threads: int):
     """An InferenceSession for ``onnx_path``; ModelUnavailableError naming the problem otherwise
     (onnxruntime missing, a provider unavailable or not enabled, a graph it cannot load).
@@ -38,6 +44,7 @@ def open_session(onnx_path: Path, providers: tuple[str, ...], intra_op_threads: 
     opts.intra_op_num_threads = intra_op_threads
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    no_spinning(opts)
     try:
         sess = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=list(providers))
     except Exception as e:  # onnxruntime raises its own pybind exception types

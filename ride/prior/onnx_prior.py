@@ -12,14 +12,22 @@ JSON (schema in docs/method.md). The sidecar of ``model.onnx`` is looked up, fir
 The session is created once per backend with explicitly chosen providers; a requested provider
 that onnxruntime does not deliver is an error, never a quiet fallback to CPU.
 
-Quantized (QDQ) models run exactly, the same on every CPU (``OnnxPriorConfig.exact_qdq``).
-onnxruntime fuses QuantizeLinear/DequantizeLinear around Conv and MatMul into integer kernels;
-on x86 CPUs without VNNI (AVX2 only) its u8s8 kernels add pairwise products in 16 bits and
-saturate (VPMADDUBSW), so the fused int8 FastDepth prior differs between CPUs with and without
-VNNI, and on AVX2-only CPUs is badly wrong on some frames (ICL frame 200, uniform-median AbsRel
-0.50 instead of 0.19). Not fusing them computes in float on the dequantized tensors, which is
-the graph's own definition and the same on every CPU: FastDepth 224×224 then takes about 1.6×
-the fused kernels' time (docs/RESULTS.md, "Prior").
+Quantized (QDQ) models run one of three ways (``OnnxPriorConfig.qdq``, or the spec flags
+``#exact``, ``#float``, ``#fused``; docs/method.md, "Quantized graphs"):
+
+- ``exact`` (the backend's default): QDQ pairs stay unfused, so the graph computes in float on
+  the dequantized tensors, its own definition, the same on every CPU. onnxruntime's default
+  fuses QuantizeLinear/DequantizeLinear around Conv and MatMul into integer kernels; on x86 CPUs
+  without VNNI (AVX2 only) its u8s8 kernels add pairwise products in 16 bits and saturate
+  (VPMADDUBSW), so the fused int8 FastDepth prior differs between CPUs with and without VNNI,
+  and on AVX2-only CPUs is badly wrong on some frames (ICL frame 200, uniform-median AbsRel 0.50
+  instead of 0.19).
+- ``float`` (the runtime's realtime preset): the weights are dequantized once at load
+  (``float_activations``) and the activations' Quantize/Dequantize pairs are dropped: the float
+  network the int8 one was quantized from, up to the rounding of its weights. No saturation, no
+  per-run weight dequantization, and onnxruntime's float convolution kernels: FastDepth 224×224
+  in about a quarter of the exact graph's time (docs/RESULTS.md, "Prior").
+- ``fused``: onnxruntime's integer kernels, for a CPU known to have VNNI.
 
 Test-time flip (``onnx:PATH#flip``, or ``OnnxPriorConfig(flip_average=True)``): the network also
 runs on the mirrored input and R_t is the mean of the two inverse depths, un-mirrored, at the
@@ -50,7 +58,7 @@ import numpy as np
 
 from ride.errors import ConfigError, InvalidInputError, ModelUnavailableError
 from ride.hints import did_you_mean, unknown_name, unknown_name_error
-from ride.onnx_session import file_sha256
+from ride.onnx_session import file_sha256, no_spinning
 from ride.prior.base import FrameContext, PriorOutput, PriorState, check_options, make_output
 from ride.validation import validate_rgb
 
@@ -77,13 +85,15 @@ _STATE_KEYS = ("name", "shape", "dtype")
 _VALID_WEIGHT_MIN = 0.5  # upsampling: a pixel is valid where ≥ half its bilinear weight is valid
 # the onnxruntime graph transformer that fuses QDQ pairs into (saturating) integer kernels
 QDQ_FUSION_OPTIMIZERS = ("QDQSelectorActionTransformer",)
+QDQ_MODES = ("exact", "float", "fused")  # OnnxPriorConfig.qdq (module docstring)
+LAYOUT_OPS = ("Transpose", "Reshape")  # move values without arithmetic: the same on floats as on int8
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class OnnxPriorConfig:
     providers: tuple[str, ...] = ("CPUExecutionProvider",)  # onnxruntime providers, in order
     intra_op_threads: int = 0  # 0 = onnxruntime's default
-    exact_qdq: bool = True  # quantized graphs in float on dequantized tensors (module docstring)
+    qdq: str = "exact"  # how a quantized (QDQ) graph runs: exact | float | fused (module docstring)
     flip_average: bool = False  # test-time flip: mean inverse depth of the frame and its mirror
     multiscale: bool = False  # also run at the sidecar's multiscale_sizes and average (module docstring)
 
@@ -96,9 +106,11 @@ class OnnxPriorConfig:
             raise ConfigError(f"prior.providers must be a non-empty sequence of provider names, got {self.providers!r}")
         if not isinstance(self.intra_op_threads, int) or self.intra_op_threads < 0:
             raise ConfigError(f"prior.intra_op_threads must be an int ≥ 0, got {self.intra_op_threads!r}")
-        for name in ("exact_qdq", "flip_average", "multiscale"):
+        for name in ("flip_average", "multiscale"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"prior.{name} must be a bool, got {getattr(self, name)!r}")
+        if self.qdq not in QDQ_MODES:
+            raise unknown_name_error("prior.qdq mode", str(self.qdq), QDQ_MODES)
 
 
 @dataclass(frozen=True, slots=True)
@@ -349,7 +361,11 @@ class OnnxPrior:
                 f"sidecar {side_path} is for a different model (sha256 {self.sidecar.sha256[:12]}…), "
                 f"not {self.model_path}"
             )
+        # a QDQ graph run other than exactly is another function of the image: its name says how
+        self.quantized = _has_qdq(self.model_path)
         flags = [f for f, on in (("flip", self.config.flip_average), ("multiscale", self.config.multiscale)) if on]
+        if self.quantized and self.config.qdq != "exact":
+            flags.append(self.config.qdq)
         self.name = f"onnx:{self.model_path.stem}" + (f"#{','.join(flags)}" if flags else "")
         if self.config.flip_average and self.sidecar.state:
             raise ConfigError(
@@ -358,7 +374,12 @@ class OnnxPrior:
             )
         if self.config.multiscale and not self.sidecar.multiscale_sizes:
             raise ConfigError(f"prior {self.name}: #multiscale needs 'multiscale_sizes' in sidecar {side_path}")
-        self._session = self._open_session(str(self.model_path))
+        self._graph: str | bytes = (
+            float_activations(self.model_path)
+            if self.quantized and self.config.qdq == "float"
+            else str(self.model_path)
+        )
+        self._session = self._open_session(self._graph)
         self._check_io()
         # (size, session) of the extra #multiscale runs; a fixed-size graph is rebound to each size
         self._extra: list[tuple[tuple[int, int], Any]] = []
@@ -394,12 +415,13 @@ class OnnxPrior:
             )
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = self.config.intra_op_threads
+        no_spinning(opts)
         try:
             sess = ort.InferenceSession(
                 model,
                 sess_options=opts,
                 providers=list(self.config.providers),
-                disabled_optimizers=list(QDQ_FUSION_OPTIMIZERS) if self.config.exact_qdq else None,
+                disabled_optimizers=list(QDQ_FUSION_OPTIMIZERS) if self.config.qdq == "exact" else None,
             )
         except Exception as e:  # onnxruntime raises its own pybind exception types
             raise ModelUnavailableError(f"prior model {self.model_path} cannot be loaded by onnxruntime: {e}") from None
@@ -441,7 +463,7 @@ class OnnxPrior:
         """A session of the fixed-size graph rebound to the network size ``size`` (h, w), checked
         by one run on zeros: its output must scale with the input as the original's
         (``base_shape``, squeezed) does."""
-        sess = self._open_session(rebind_input_size(self.model_path, self.sidecar, size))
+        sess = self._open_session(rebind_input_size(self._graph, self.sidecar, size))
         shape = self._zeros_output_shape(sess, size)
         (h0, w0), (h, w) = self.sidecar.input_size, size
         expect = (round(base_shape[0] * h / h0), round(base_shape[1] * w / w0)) if len(base_shape) == 2 else None
@@ -584,25 +606,116 @@ class OnnxPrior:
         return inv, good
 
 
-SPEC_FLAGS = ("flip", "multiscale")  # onnx:PATH#flip, onnx:PATH#multiscale, onnx:PATH#flip,multiscale
+# onnx:PATH#flip, #multiscale, #flip,multiscale; one QDQ mode (#exact, #float, #fused) may join them
+SPEC_FLAGS = ("flip", "multiscale", *QDQ_MODES)
 
 
-def rebind_input_size(model_path: Path, sidecar: Sidecar, size: tuple[int, int]) -> bytes:
+def _load_onnx(what: str):
+    try:
+        import onnx
+        from onnx import numpy_helper
+    except ImportError as e:
+        raise ModelUnavailableError(f"the onnx package is needed to {what} ({e})") from None
+    return onnx, numpy_helper
+
+
+def _has_qdq(model_path: Path) -> bool:
+    """Whether the graph holds QuantizeLinear / DequantizeLinear nodes (a file onnx cannot parse
+    counts as not: onnxruntime's own error names the problem when the session opens)."""
+    try:
+        onnx, _ = _load_onnx(f"inspect {model_path}")
+        graph = onnx.load(str(model_path), load_external_data=False).graph
+    except Exception:  # onnx raises DecodeError and friends for a file that is no model
+        return False
+    return any(n.op_type in ("QuantizeLinear", "DequantizeLinear") for n in graph.node)
+
+
+def float_activations(model_path: Path) -> bytes:
+    """The serialized float graph of a QDQ model (``qdq = "float"``): every DequantizeLinear of
+    a constant (weights, biases) becomes that constant in float32, computed as onnxruntime does,
+    ``(q − zero_point) · scale`` per tensor or per ``axis``; every QuantizeLinear → DequantizeLinear
+    pair on an activation is dropped, its consumers reading the float tensor. A Quantize or
+    Dequantize node of any other kind (the graph's own input or output conversion) stays."""
+    onnx, numpy_helper = _load_onnx(f"run {model_path} with float activations")
+    m = onnx.load(str(model_path))
+    g = m.graph
+    consts = {t.name: t for t in g.initializer}
+    producer = {o: n for n in g.node for o in n.output}
+    readers: dict[str, set[str]] = {}  # tensor → the op types that read it
+    for n in g.node:
+        for i in n.input:
+            readers.setdefault(i, set()).add(n.op_type)
+    readers.update({o.name: readers.get(o.name, set()) | {"<output>"} for o in g.output})
+    rename: dict[str, str] = {}
+    relayout: dict[int, str] = {}  # layout node (by id) → the float tensor it reads instead of Q's output
+    folded, kept = [], []
+    for n in g.node:
+        if n.op_type == "DequantizeLinear" and n.input[0] in consts:
+            q = numpy_helper.to_array(consts[n.input[0]]).astype(np.int64)
+            scale = numpy_helper.to_array(consts[n.input[1]]).astype(np.float32)
+            zp = (
+                numpy_helper.to_array(consts[n.input[2]]).astype(np.int64)
+                if len(n.input) > 2 and n.input[2]
+                else np.zeros(scale.shape, np.int64)
+            )
+            if scale.ndim == 1 and q.ndim > 1:  # per-axis
+                axis = next((a.i for a in n.attribute if a.name == "axis"), 1)
+                shape = [1] * q.ndim
+                shape[axis] = -1
+                scale, zp = scale.reshape(shape), zp.reshape(shape)
+            folded.append(numpy_helper.from_array((q - zp).astype(np.float32) * scale, n.output[0]))
+            continue
+        src = producer.get(n.input[0]) if n.op_type == "DequantizeLinear" else None
+        if src is not None and src.op_type == "QuantizeLinear":
+            rename[n.output[0]] = src.input[0]
+            continue
+        layout = src is not None and src.op_type in LAYOUT_OPS and readers[src.output[0]] <= {"DequantizeLinear"}
+        q = producer.get(src.input[0]) if layout else None
+        if q is not None and q.op_type == "QuantizeLinear":  # Q → Transpose/Reshape → DQ: the layout op on floats
+            relayout[id(src)] = q.input[0]
+            rename[n.output[0]] = src.output[0]
+            continue
+        kept.append(n)
+
+    def resolve(name: str) -> str:  # pairs chain (Q → DQ → Q → DQ): follow to the float tensor
+        while name in rename:
+            name = rename[name]
+        return name
+
+    for n in kept:
+        if id(n) in relayout:
+            n.input[0] = relayout[id(n)]
+        for k, name in enumerate(n.input):
+            n.input[k] = resolve(name)
+    for o in g.output:  # an output that was Dequantize(Quantize(x)): x's producer writes it
+        src = resolve(o.name)
+        if src != o.name:
+            for n in kept:
+                n.output[:] = [o.name if t == src else t for t in n.output]
+                n.input[:] = [o.name if t == src else t for t in n.input]
+    used = {i for n in kept for i in n.input} | {o.name for o in g.output}
+    kept = [n for n in kept if n.op_type != "QuantizeLinear" or any(o in used for o in n.output)]
+    used = {i for n in kept for i in n.input}
+    inits = [t for t in g.initializer if t.name in used] + [t for t in folded if t.name in used]
+    del g.node[:]
+    g.node.extend(kept)
+    del g.initializer[:]
+    g.initializer.extend(inits)
+    del g.value_info[:]
+    return m.SerializeToString()
+
+
+def rebind_input_size(model: Path | str | bytes, sidecar: Sidecar, size: tuple[int, int]) -> bytes:
     """The serialized graph of a fixed-size model with its image input set to ``size`` (h, w).
 
     A fully convolutional network exported at one size keeps that size in its input type and in
     the shape constants of its Reshape nodes (FastDepth's output Reshape to [1, 224, 224, 1]).
     Each Reshape shape constant holding the old (h, w) as two consecutive entries gets the new
     one; output and intermediate shapes are dropped for onnxruntime to infer. Whether that was
-    all the graph needed is checked by the caller with one run (``OnnxPrior._rebound_session``)."""
-    try:
-        import onnx
-        from onnx import numpy_helper
-    except ImportError as e:
-        raise ModelUnavailableError(
-            f"the onnx package is needed to rebind {model_path} for #multiscale ({e})"
-        ) from None
-    m = onnx.load(str(model_path))
+    all the graph needed is checked by the caller with one run (``OnnxPrior._rebound_session``).
+    ``model`` is a file or a serialized graph (``float_activations``)."""
+    onnx, numpy_helper = _load_onnx("rebind a prior graph for #multiscale")
+    m = onnx.load_from_string(model) if isinstance(model, bytes) else onnx.load(str(model))
     inp = next(i for i in m.graph.input if i.name == sidecar.input_name)
     dims = inp.type.tensor_type.shape.dim
     hi, wi = (-2, -1) if sidecar.layout == "nchw" else (-3, -2)
@@ -629,7 +742,7 @@ def from_spec(arg: str | None, **ctx: Any) -> OnnxPrior:
     """``onnx:PATH``, with flags after ``#``: ``flip`` (test-time flip), ``multiscale`` (the
     sidecar's extra sizes), or both (``#flip,multiscale``); options ``providers``,
     ``intra_op_threads``, ``sidecar`` or ``config``."""
-    check_options("onnx", ctx, ("providers", "intra_op_threads", "sidecar", "config"))
+    check_options("onnx", ctx, ("providers", "intra_op_threads", "qdq", "sidecar", "config"))
     flags: set[str] = set()
     if arg and "#" in arg:
         arg, _, tail = arg.rpartition("#")
@@ -640,8 +753,8 @@ def from_spec(arg: str | None, **ctx: Any) -> OnnxPrior:
     if not arg:
         raise ConfigError("the onnx prior needs a model path: 'onnx:PATH'")
     config = ctx.get("config")
-    if config is not None and ("providers" in ctx or "intra_op_threads" in ctx):
-        raise ConfigError("pass either config= or providers=/intra_op_threads=, not both")
+    if config is not None and ("providers" in ctx or "intra_op_threads" in ctx or "qdq" in ctx):
+        raise ConfigError("pass either config= or providers=/intra_op_threads=/qdq=, not both")
     if config is None:
         kw = {}
         if "providers" in ctx:
@@ -649,9 +762,16 @@ def from_spec(arg: str | None, **ctx: Any) -> OnnxPrior:
             kw["providers"] = (p,) if isinstance(p, str) else tuple(p)
         if "intra_op_threads" in ctx:
             kw["intra_op_threads"] = ctx["intra_op_threads"]
+        if "qdq" in ctx:
+            kw["qdq"] = ctx["qdq"]
         config = OnnxPriorConfig(**kw)
     if "flip" in flags:
         config = replace(config, flip_average=True)
     if "multiscale" in flags:
         config = replace(config, multiscale=True)
+    modes = [f for f in QDQ_MODES if f in flags]
+    if len(modes) > 1:
+        raise ConfigError(f"onnx prior spec '#{tail}' names {len(modes)} QDQ modes ({', '.join(modes)}); name one")
+    if modes:  # the spec's own mode wins over qdq= (the runtime's pipeline.prior_qdq)
+        config = replace(config, qdq=modes[0])
     return OnnxPrior(Path(arg).expanduser(), sidecar=ctx.get("sidecar"), config=config)

@@ -820,3 +820,129 @@ class TestMultiscale:
         out = ms.run(img, None)[0]
         assert out.raw.shape == gt.shape and np.isfinite(out.prior).all()
         assert scaled_absrel(out.prior, gt, np.ones_like(gt, bool))[0] < 0.25
+
+
+# ---------------------------------------------------------------- quantized graphs: exact / float / fused
+
+
+def qdq_conv_graph(size=16):
+    """A tiny QDQ graph as quantizers write them: the input quantized to uint8 and back, a 3×3
+    Conv (3 → 2 channels) on per-channel int8 weights and an int32 bias, each dequantized, a Relu,
+    the activation quantized and back, then a Q → Transpose → DQ round trip (a layout op in the
+    integer domain) and 1 + channel 0 as the output. Returns (graph, w_float, b_float)."""
+    from onnx import numpy_helper
+
+    rng = np.random.default_rng(7)
+    w_q = rng.integers(-127, 128, (2, 3, 3, 3)).astype(np.int8)
+    w_s = np.float32([0.004, 0.0025])
+    b_q = rng.integers(-500, 500, 2).astype(np.int32)
+    b_s = np.float32([0.0004, 0.00025])
+    a_s, a_zp = np.float32(1 / 255), np.uint8(0)
+    r_s, r_zp = np.float32(0.02), np.uint8(3)
+    inits = [
+        numpy_helper.from_array(w_q, "w_q"),
+        numpy_helper.from_array(w_s, "w_s"),
+        numpy_helper.from_array(np.zeros(2, np.int8), "w_zp"),
+        numpy_helper.from_array(b_q, "b_q"),
+        numpy_helper.from_array(b_s, "b_s"),
+        numpy_helper.from_array(np.zeros(2, np.int32), "b_zp"),
+        numpy_helper.from_array(np.array(a_s), "a_s"),
+        numpy_helper.from_array(np.array(a_zp), "a_zp"),
+        numpy_helper.from_array(np.array(r_s), "r_s"),
+        numpy_helper.from_array(np.array(r_zp), "r_zp"),
+        numpy_helper.from_array(np.float32([1.0]), "one"),
+        numpy_helper.from_array(np.array([0], np.int64), "c0"),
+    ]
+    nodes = [
+        helper.make_node("QuantizeLinear", ["x", "a_s", "a_zp"], ["x_q"]),
+        helper.make_node("DequantizeLinear", ["x_q", "a_s", "a_zp"], ["x_dq"]),
+        helper.make_node("DequantizeLinear", ["w_q", "w_s", "w_zp"], ["w"], axis=0),
+        helper.make_node("DequantizeLinear", ["b_q", "b_s", "b_zp"], ["b"], axis=0),
+        helper.make_node("Conv", ["x_dq", "w", "b"], ["conv"], pads=[1, 1, 1, 1]),
+        helper.make_node("Relu", ["conv"], ["relu"]),
+        helper.make_node("QuantizeLinear", ["relu", "r_s", "r_zp"], ["relu_q"]),
+        helper.make_node("Transpose", ["relu_q"], ["relu_qt"], perm=[0, 1, 3, 2]),
+        helper.make_node("DequantizeLinear", ["relu_qt", "r_s", "r_zp"], ["relu_t"]),
+        helper.make_node("Gather", ["relu_t", "c0"], ["ch0"], axis=1),
+        helper.make_node("Add", ["ch0", "one"], ["y"]),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "qdq_conv",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, size, size])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 1, size, size])],
+        inits,
+    )
+    w = (w_q.astype(np.float32) * w_s[:, None, None, None]).astype(np.float32)
+    b = (b_q.astype(np.float32) * b_s).astype(np.float32)
+    return graph, w, b
+
+
+def conv3x3_reference(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[1, C, h, w] ⊛ [K, C, 3, 3] + b with zero padding, in float64."""
+    _, C, h, wd = x.shape
+    xp = np.pad(x[0].astype(np.float64), ((0, 0), (1, 1), (1, 1)))
+    out = np.zeros((w.shape[0], h, wd))
+    for k in range(w.shape[0]):
+        for c in range(C):
+            for dy in range(3):
+                for dx in range(3):
+                    out[k] += w[k, c, dy, dx] * xp[c, dy : dy + h, dx : dx + wd]
+        out[k] += b[k]
+    return out
+
+
+class TestQuantizedModes:
+    def test_float_graph_is_the_float_network(self, tmp_path):
+        """#float: no Q/DQ node is left, the weights are the dequantized constants and the
+        activations are not rounded: the output is conv(x, w) + b → relu, transposed, + 1, in
+        float (float32 against float64: 1e-5); #exact rounds the input to 1/255 and the
+        activation to 0.02, so it differs by up to a rounding step."""
+        from ride.prior.onnx_prior import float_activations
+
+        graph, w, b = qdq_conv_graph()
+        p = write_model(tmp_path, graph)
+        folded = onnx.load_from_string(float_activations(p))
+        onnx.checker.check_model(folded)
+        assert not {n.op_type for n in folded.graph.node} & {"QuantizeLinear", "DequantizeLinear"}
+        assert [o.name for o in folded.graph.output] == ["y"]
+        img = gradient_image()
+        x = (img.astype(np.float32) / np.float32(255.0)).transpose(2, 0, 1)[None]
+        want = 1.0 + np.maximum(conv3x3_reference(x, w, b), 0)[0].T
+        flt = make_prior(f"onnx:{p}#float", intra_op_threads=1)
+        exact = make_prior(f"onnx:{p}", intra_op_threads=1)
+        assert flt.name.endswith("#float") and exact.name == "onnx:tiny" and flt.quantized
+        got = flt.run(img, None)[0].raw
+        np.testing.assert_allclose(got, want, rtol=1e-5)
+        ex = exact.run(img, None)[0].raw
+        assert np.abs(ex - want).max() <= 0.02 / 2 + 0.02  # activation step (plus the input's rounding)
+        assert np.abs(ex - want).max() > 1e-4  # and the exact graph does round
+
+    def test_mode_from_flag_option_and_errors(self, tmp_path):
+        graph, _, _ = qdq_conv_graph()
+        p = write_model(tmp_path, graph)
+        assert make_prior(f"onnx:{p}", qdq="float").config.qdq == "float"
+        assert make_prior(f"onnx:{p}#exact", qdq="float").config.qdq == "exact"  # the spec's flag wins
+        assert make_prior(f"onnx:{p}#fused").name == "onnx:tiny#fused"
+        with pytest.raises(ConfigError, match="2 QDQ modes"):
+            make_prior(f"onnx:{p}#float,exact")
+        with pytest.raises(ConfigError, match="qdq mode 'int4'"):
+            make_prior(f"onnx:{p}", qdq="int4")
+        # a float graph has nothing to dequantize: every mode is the same network, and its name says none
+        plain = write_model(tmp_path, mean_graph(), name="plain.onnx")
+        assert make_prior(f"onnx:{plain}", qdq="float").name == "onnx:plain"
+
+    def test_fastdepth_float_close_to_exact_and_as_accurate(self, fastdepth, icl):
+        """FastDepth with float activations against the exact QDQ graph on 10 ICL frames:
+        measured median relative difference 2.4–3.6 % per frame; median-scaled AbsRel within
+        0.01 of the exact graph's on average (docs/method.md, "Quantized graphs")."""
+        flt = make_prior(f"onnx:{shared_path(*FASTDEPTH)}#float", intra_op_threads=2)
+        diffs, err_f, err_e = [], [], []
+        for img, gt, _ in icl:
+            a, e = flt.run(img, None)[0], fastdepth.run(img, None)[0]
+            diffs.append(float(np.median(np.abs(a.raw / e.raw - 1))))
+            full = np.ones_like(gt, bool)
+            err_f.append(scaled_absrel(a.prior, gt, full)[0])
+            err_e.append(scaled_absrel(e.prior, gt, full)[0])
+        assert 0.005 < np.median(diffs) < 0.06, np.round(diffs, 4)
+        assert abs(np.mean(err_f) - np.mean(err_e)) < 0.01, (np.mean(err_f), np.mean(err_e))
