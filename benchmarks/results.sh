@@ -16,7 +16,11 @@ mkdir -p "$OUT"
 declare -A W=([icl]="$ICL runs/icl_every10.ply 2 100" [synth1]="runs/test_seeds/seed_1 runs/test_seeds/seed_1/map.ply 1 30"
               [synth9]="runs/test_seeds/seed_9 runs/test_seeds/seed_9/map.ply 1 30"
               [synth15]="runs/test_seeds/seed_15 runs/test_seeds/seed_15/map.ply 1 30")
-run() { echo "results: $*" >&2; .venv/bin/ride eval "$@" --quiet; }
+# Part 1 relocalizes every frame (the paper's schedule) at the serving render scale 0.6; the
+# realtime preset's own numbers (pose tracked between relocalizations) are docs/RESULTS.md "Presets".
+# PIPE replaces these arguments, e.g. PIPE="--preset realtime" for every table under the default.
+read -r -a PIPE_ARGS <<< "${PIPE---preset paper --set pipeline.localizer.render_scale=0.6}"
+run() { echo "results: $* ${PIPE_ARGS[*]}" >&2; .venv/bin/ride eval "$@" "${PIPE_ARGS[@]}" --quiet; }
 for t in ${TABLES:-1 8 1b 3 4 2}; do
   for w in icl synth1 synth9 synth15; do
     read -r seq map every out0 <<< "${W[$w]}"

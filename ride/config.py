@@ -75,13 +75,15 @@ class _Section(BaseModel):
 
 # Presets: named sets of pipeline defaults, applied above the built-in defaults and below every
 # other layer (``pipeline.preset``, ``--preset``, ``RIDE_PRESET``). ``realtime`` is the built-in
-# default: the pose is tracked between relocalizations, the render is at 0.6 of the frame.
-# ``paper`` is the paper's protocol: every frame relocalizes against a full-size render.
+# default: the pose is tracked between relocalizations, the render is at 0.6 of the frame, a
+# quantized prior runs with float activations. ``paper`` is the paper's protocol: every frame
+# relocalizes against a full-size render, and the quantized prior runs exactly as its graph says.
 PRESETS: dict[str, dict[tuple[str, ...], Any]] = {
     "realtime": {},
     "paper": {
         ("pipeline", "tracking", "enabled"): False,
         ("pipeline", "localizer", "render_scale"): 1.0,
+        ("pipeline", "prior_qdq"): "exact",
     },
 }
 DEFAULT_PRESET = "realtime"
@@ -97,11 +99,19 @@ class PipelineSettings(_Section):
     )
     prior: str = Field(
         DEFAULT_PRIOR,
-        description="prior spec: fastdepth (packaged) | onnx:PATH[#flip,multiscale] "
+        description="prior spec: fastdepth (packaged) | onnx:PATH[#flip,multiscale,exact|float|fused] "
         "| map | simulated[:SEED] (simulated needs ground truth)",
     )
+    prior_qdq: Literal["exact", "float", "fused"] = Field(
+        "float",
+        description="how a quantized (QDQ) ONNX prior runs: float (weights dequantized at load, float "
+        "activations) | exact (the QDQ graph unfused) | fused (onnxruntime's int8 kernels, for VNNI CPUs); "
+        "a spec flag (#exact, #float, #fused) wins",
+    )
     matcher: str = Field(DEFAULT_MATCHER, description=f"matcher: {' | '.join(MATCHER_NAMES)}")
-    threads: int = Field(2, ge=1, le=256, description="onnxruntime intra-op threads of the calibrator")
+    threads: int = Field(
+        2, ge=1, le=256, description="onnxruntime intra-op threads of each graph (prior, XFeat, calibrator)"
+    )
     calibrator_dir: Path = Field(ARTIFACTS / "calibrator", description="folder of calibrator.onnx and its manifest")
     providers: tuple[str, ...] = Field(
         ("CPUExecutionProvider",),
@@ -168,6 +178,7 @@ class PipelineSettings(_Section):
             config=self.pipeline_config(),
             providers=self.providers,
             threads=self.threads,
+            prior_qdq=self.prior_qdq,
         )
 
 
@@ -213,6 +224,12 @@ class ServerSettings(_Section):
         ge=0,
         description="frames computed at once across all sessions (the others wait their turn, "
         "first come first served); 0 = the usable CPU cores",
+    )
+    reloc_phases: bool = Field(
+        True,
+        description="give successive sessions successive relocalization phases, so that routes "
+        "started together do not relocalize on the same frames; false: every route keeps the "
+        "schedule of a route run alone (ride eval), for comparing results across servers",
     )
     max_streams: int = Field(
         0,

@@ -405,6 +405,7 @@ def serve(
         max_queued_frames=settings.max_queued_frames,
         idle_timeout_s=settings.idle_timeout_s,
         step_workers=settings.step_limit,
+        reloc_phases=settings.reloc_phases,
         clock=clock,
     ).start()
     servicer.manager = manager

@@ -24,6 +24,7 @@ else gets the same ``SessionNotFoundError`` as for an unknown id.
 from __future__ import annotations
 
 import enum
+import itertools
 import logging
 import secrets
 import threading
@@ -192,6 +193,8 @@ class SessionManager:
         max_queued_frames: frames of one session waiting to start (PROCESS_ALL); more → QueueFullError.
         idle_timeout_s: a session unused this long, with nothing queued or running, is evicted.
         step_workers: steps computed at once across sessions; 0 = the usable CPU cores.
+        reloc_phases: created routes get relocalization phases 0, 1, 2, … so that routes started
+            together relocalize on different frames; False: all on the schedule of a route run alone.
         clock: seconds, monotonic; a fake one makes eviction testable.
         sweep_interval_s: how often the sweeper thread (``start``) evicts; default idle_timeout_s / 4.
     """
@@ -204,6 +207,7 @@ class SessionManager:
         max_queued_frames: int = 4,
         idle_timeout_s: float = 300.0,
         step_workers: int = 0,
+        reloc_phases: bool = True,
         clock: Callable[[], float] = time.monotonic,
         sweep_interval_s: float | None = None,
     ):
@@ -213,6 +217,9 @@ class SessionManager:
                 f">= 1, idle_timeout_s ({idle_timeout_s}) > 0 and step_workers ({step_workers}) >= 0"
             )
         self.runtime = runtime
+        # successive relocalization phases per created route (Runtime.new_session's reloc_phase),
+        # or phase 0 for all (the schedule of a route run alone)
+        self._phases = itertools.count() if reloc_phases else itertools.repeat(0)
         self.max_sessions = max_sessions
         self.max_queued_frames = max_queued_frames
         self.idle_timeout_s = float(idle_timeout_s)
@@ -282,7 +289,8 @@ class SessionManager:
     ) -> SessionInfo:
         """A new route on ``map_id`` for width×height frames with intrinsics ``K`` [3, 3] px."""
         self._check_map(map_id)
-        return self._add(self.runtime.new_session(map_id, K, width, height), options, owner)
+        state = self.runtime.new_session(map_id, K, width, height, reloc_phase=next(self._phases))
+        return self._add(state, options, owner)
 
     def resume_from_bytes(
         self, data: bytes, *, options: SessionOptions = SessionOptions(), owner: str | None = None

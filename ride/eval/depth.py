@@ -60,7 +60,7 @@ from ride.errors import ConfigError, InvalidInputError
 from ride.eval.metrics import frame_metrics, heldout_error, pooled_mean, tge, valid_depth_mask
 from ride.eval.reloc_eval import perturb_pose
 from ride.flow import FlowResult, flow_from_depth
-from ride.geometry import invert_pose
+from ride.geometry import invert_pose, pose_error
 from ride.hints import unknown_name_error
 from ride.prior import DEFAULT_PRIOR, PriorOutput, resolve_prior_spec
 from ride.reloc.matching import DEFAULT_MATCHER
@@ -398,6 +398,8 @@ class _ServedFront:
                 QueryFrame(image, T_coarse, ts), self.state, depth_gt=depth_gt, drop_anchors=info["outage"]
             )
             info["reloc_status"] = res.status.value
+            t_err, r_err = pose_error(res.T_cw, T_gt)
+            info |= {"pose_source": res.pose_source, "t_err_cm": 100 * float(t_err), "r_err_deg": float(r_err)}
         info["n_anchors"] = int(len(res.anchors_z))
         info["n_heldout"] = int(len(rgbd.z_heldout)) if rgbd is not None else 0
         info["flow_used"] = bool(res.flow_used)
@@ -447,10 +449,12 @@ def evaluate_depth(
     the outputs themselves (benchmarks/tge_spectrum.py). Returns a JSON-ready dict::
 
         {"sequence", "prior", "anchors", "simulated_prior", "aggregation", "config",
-         "frames": [{"index", "outage", "n_anchors", "n_heldout", ["reloc_status"],
+         "frames": [{"index", "outage", "n_anchors", "n_heldout",
+                     ["reloc_status", "pose_source", "t_err_cm", "r_err_deg"],
                      "methods": {name: {"abs_rel", "delta1", "coverage", "n_scored", "heldout", "tge"}}}],
          "methods": {name: {"abs_rel", "delta1", "heldout", "tge", "coverage", "outage_coverage",
-                            "frames_scored", "tge_pairs"}}}
+                            "frames_scored", "tge_pairs"}},
+         "pose": {"n", "t_err_cm_median", "r_err_deg_median", "relocalized_share", "by_source"} | None}
     """
     config = DepthEvalConfig(
         anchors=anchors,
@@ -557,6 +561,26 @@ def evaluate_depth(
         },
         "frames": per_frame,
         "methods": summary,
+        "pose": pose_summary(per_frame) if config.anchors == "reloc" else None,
+    }
+
+
+def pose_summary(per_frame: list[dict]) -> dict:
+    """Pose error against ground truth over all frames (relocalized, tracked or left coarse) and
+    per source, with the share of frames that relocalized."""
+
+    def stats(rows: list[dict]) -> dict:
+        return {
+            "n": len(rows),
+            "t_err_cm_median": float(np.median([r["t_err_cm"] for r in rows])) if rows else None,
+            "r_err_deg_median": float(np.median([r["r_err_deg"] for r in rows])) if rows else None,
+        }
+
+    sources = sorted({f["pose_source"] for f in per_frame})
+    return {
+        **stats(per_frame),
+        "relocalized_share": sum(f["pose_source"] == "reloc" for f in per_frame) / max(len(per_frame), 1),
+        "by_source": {s: stats([f for f in per_frame if f["pose_source"] == s]) for s in sources},
     }
 
 
@@ -625,4 +649,14 @@ def format_table(result: dict) -> str:
             f"{f(m['coverage'], fmt='{:.3f}'):>7} {f(m['outage_coverage'], fmt='{:.3f}'):>10}"
         )
     lines.append(f"({result['aggregation']})")
+    pose = result.get("pose")
+    if pose:
+        lines.append(
+            f"pose over all {pose['n']} frames: {pose['t_err_cm_median']:.2f} cm / {pose['r_err_deg_median']:.3f}° "
+            f"median, {100 * pose['relocalized_share']:.0f} % relocalized"
+            + "".join(
+                f"; {s} {v['n']}: {v['t_err_cm_median']:.2f} cm / {v['r_err_deg_median']:.3f}°"
+                for s, v in pose["by_source"].items()
+            )
+        )
     return "\n".join(lines)

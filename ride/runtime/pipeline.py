@@ -36,7 +36,7 @@ from ride.flow import FlowConfig, FlowResult, compute_flow, detect_cut
 from ride.geometry import invert_pose
 from ride.paths import ARTIFACTS
 from ride.prior import DEFAULT_PRIOR, make_prior
-from ride.prior.base import FrameContext, PriorOutput
+from ride.prior.base import FrameContext, PriorOutput, resolve_prior_spec
 from ride.reloc import Anchors, LocalizerConfig, RelocResult, RelocStatus, relocalize
 from ride.reloc.matching import DEFAULT_MATCHER, MatcherConfig, make_matcher
 from ride.reloc.pnp import PoseQuality
@@ -63,8 +63,8 @@ class PipelineConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     matcher: MatcherConfig = field(default_factory=MatcherConfig)  # the runtime's matcher settings
     cut_resets_flow: bool = True  # a detected cut (ride.flow.detect_cut) counts as missing flow
-    overlap: bool = True  # run prior and flow beside relocalization when the prior does not need
-    # the refined pose (learned priors); same results, less latency
+    overlap: bool = True  # run the flow, and the prior when it does not need the refined pose (learned
+    # priors), beside relocalization or tracking and beside each other; same results, less latency
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,15 +118,23 @@ class Runtime:
         config: PipelineConfig = PipelineConfig(),
         providers: tuple[str, ...] = ("CPUExecutionProvider",),
         threads: int = 2,
+        prior_qdq: str = "float",
     ):
         # Without maps the runtime cannot relocalize: every frame must bring its anchors (evaluation
         # with depth-sensor anchors, or a robot whose own localizer supplies them).
         self.maps = dict(maps)
         self.config = config
         self.prior_spec = prior
-        self.prior = make_prior(prior)
+        # ``threads`` sizes every onnxruntime session of the runtime (prior, XFeat, calibrator)
+        # unless the matcher's own setting says otherwise; ``prior_qdq`` is how a quantized ONNX
+        # prior runs (ride.prior.onnx_prior: exact | float | fused) unless its spec names a mode
+        onnx_prior = resolve_prior_spec(prior).startswith("onnx:")
+        self.prior = make_prior(prior, intra_op_threads=threads, qdq=prior_qdq) if onnx_prior else make_prior(prior)
         self.matcher_name = matcher
-        self.matcher = make_matcher(matcher, config.matcher)
+        mcfg = (
+            config.matcher if config.matcher.onnx_threads is not None else replace(config.matcher, onnx_threads=threads)
+        )
+        self.matcher = make_matcher(matcher, mcfg)
         self.calibrator = CalibratorRuntime(calibrator_dir, providers=providers, intra_op_threads=threads)
         # what this runtime serves, by content hash: reported by the service, written into every snapshot
         self.identity: ServedIdentity = identify(
@@ -138,13 +146,21 @@ class Runtime:
             calibrator_manifest=self.calibrator.manifest,
         )
         self.working_size = self.calibrator.working_size  # (W, H)
-        # one worker: prior + flow of a frame overlap that frame's relocalization (numba, OpenCV and
-        # onnxruntime release the GIL); shared by all sessions, each step waits for its own job
-        self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ride-side") if config.overlap else None
+        # two workers: a frame's prior and its flow run beside each other and beside that frame's
+        # relocalization or tracking (numba, OpenCV and onnxruntime release the GIL); shared by all
+        # sessions, each step waits for its own jobs
+        self._side = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ride-side") if config.overlap else None
 
-    def new_session(self, map_id: str | None, K: np.ndarray, width: int, height: int) -> SessionState:
+    def new_session(
+        self, map_id: str | None, K: np.ndarray, width: int, height: int, *, reloc_phase: int = 0
+    ) -> SessionState:
         """The state at the start of a route on map ``map_id`` with frames of width×height and K.
-        ``map_id`` is None only on a runtime without maps, whose frames bring their own anchors."""
+        ``map_id`` is None only on a runtime without maps, whose frames bring their own anchors.
+
+        ``reloc_phase`` (≥ 0, taken modulo tracking.reloc_interval) brings the route's first
+        scheduled relocalization that many frames early, so that routes started together do not
+        relocalize on the same frames: a replica numbers its sessions' phases 0, 1, 2, …
+        (service.sessions)."""
         if map_id is None and self.maps:
             raise InvalidInputError(f"a session needs a map; this runtime has {sorted(self.maps)}")
         if map_id is not None and map_id not in self.maps:
@@ -156,6 +172,8 @@ class Runtime:
             and height >= 16
         ):
             raise InvalidInputError(f"frame size must be integers >= 16, got {width}x{height}")
+        if not (isinstance(reloc_phase, (int, np.integer)) and reloc_phase >= 0):
+            raise InvalidInputError(f"reloc_phase must be an integer >= 0, got {reloc_phase!r}")
         K = validate_K(K, int(width), int(height))
         return SessionState(
             map_id=map_id,
@@ -165,6 +183,7 @@ class Runtime:
             identity=self.identity.for_session(map_id),
             prior_state=self.prior.init_state(),
             calibrator=self.calibrator.init_state(),
+            since_reloc=int(reloc_phase) % self.config.tracking.reloc_interval,  # held until the first refined pose
         )
 
     def check_state(self, state: SessionState) -> SessionState:
@@ -249,24 +268,32 @@ def step(
     Wc, Hc = runtime.working_size
     small = cv2.resize(image, (Wc, Hc), interpolation=cv2.INTER_AREA)
 
-    def prior_and_flow(T_cw: np.ndarray) -> tuple:
+    def run_prior(T_cw: np.ndarray) -> tuple:
         t0, c0 = time.perf_counter(), time.process_time()
         ctx = FrameContext(index=state.frame_index, gmap=gmap, T_cw=T_cw, K=state.K, depth_gt=depth_gt)
         out = runtime.prior.run(image, state.prior_state, frame_ctx=ctx)
-        t1, c1 = time.perf_counter(), time.process_time()
+        if serial:
+            cpu["prior"] = cpu_since(c0)
+        return out, (time.perf_counter() - t0) * 1e3
+
+    def run_flow() -> tuple:
+        t0, c0 = time.perf_counter(), time.process_time()
         flow: FlowResult | None = None
         if state.prev_image is not None:
             flow = compute_flow(small, state.prev_image, cfg.flow)
             if cfg.cut_resets_flow and detect_cut(flow, cfg.flow):
                 flow = None
         if serial:
-            cpu["prior"], cpu["flow"] = (c1 - c0) * 1e3, cpu_since(c1)
-        return out, flow, (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+            cpu["flow"] = cpu_since(c0)
+        return flow, (time.perf_counter() - t0) * 1e3
 
-    # A prior that needs the refined pose (the map) runs after relocalization; any other beside it.
-    side = None
-    if runtime._side is not None and runtime.prior.kind != "map" and anchors is None:
-        side = runtime._side.submit(prior_and_flow, T_coarse)
+    # The flow needs nothing of this frame's pose: it runs beside relocalization or tracking. So
+    # does a prior that does not need the refined pose; the map prior runs after relocalization.
+    side_prior = side_flow = None
+    if runtime._side is not None:
+        side_flow = runtime._side.submit(run_flow)
+        if runtime.prior.kind != "map" and anchors is None:
+            side_prior = runtime._side.submit(run_prior, T_coarse)
     c0 = time.process_time()
     gray = to_gray(image) if cfg.tracking.enabled and anchors is None else None
     source = "given"
@@ -278,9 +305,8 @@ def step(
         cpu["track" if source == "track" else "reloc"] = cpu_since(c0)
     feed = not drop_anchors and (source != "track" or cfg.tracking.feed_anchors)
     calib_anchors = reloc.anchors if feed else Anchors.empty()
-    (prior_out, prior_state), flow, timings["prior"], timings["flow"] = (
-        side.result() if side is not None else prior_and_flow(reloc.T_cw)
-    )
+    (prior_out, prior_state), timings["prior"] = side_prior.result() if side_prior else run_prior(reloc.T_cw)
+    flow, timings["flow"] = side_flow.result() if side_flow else run_flow()
 
     t0, c0 = time.perf_counter(), time.process_time()
     P_small, floor_small = prior_to_working(prior_out.prior, prior_out.floor_mask, Wc, Hc)
@@ -331,7 +357,9 @@ def step(
         track_gray=gray if tracked else None,
         track_points=points if tracked else None,
         map_points=(_surface(reloc) if source == "reloc" else state.map_points) if tracked else None,
-        since_reloc=0 if source != "track" else state.since_reloc + 1,
+        # a relocalization restarts the count, except that the route's phase (new_session) stands
+        # until its first refined pose
+        since_reloc=state.since_reloc + 1 if source == "track" else state.since_reloc if state.T_cw_last is None else 0,
         reloc_points=(len(points) if source == "reloc" else state.reloc_points) if tracked else 0,
     )
     return result, new_state

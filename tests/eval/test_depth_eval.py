@@ -18,6 +18,7 @@ from ride.eval.depth import (
     register_method,
     sample_rgbd_anchors,
 )
+from ride.geometry import pose_error
 from ride.render.ply import read_ply
 from ride.runtime.pipeline import PipelineConfig
 from ride.synth import generate_sequence
@@ -224,8 +225,9 @@ def test_reloc_mode_passes_the_matcher_config(tmp_path):
 
 def test_reloc_mode_passes_the_localizer_config(tmp_path):
     """pipeline_config's localizer reaches the runtime: with the second pass (render again at the
-    refined pose, re-match) the anchors are those of the second match, so their count differs from
-    the one-pass run on some frame; the setting is recorded (None in rgbd mode, which does not
+    refined pose, re-match, PnP again) the refined pose is that of the second match, so its error
+    differs from the one-pass run's on some frame (the anchor count does not tell: surface anchors
+    fill the anchor budget either way); the setting is recorded (None in rgbd mode, which does not
     relocalize)."""
 
     root = generate_sequence(0, tmp_path, n_frames=3, width=320, height=240, n_gaussians=60_000, progress=False)
@@ -244,7 +246,7 @@ def test_reloc_mode_passes_the_localizer_config(tmp_path):
     }
     assert runs[False]["config"]["reloc_second_pass"] is False and runs[True]["config"]["reloc_second_pass"] is True
     assert all(f["reloc_status"] == "OK" for r in runs.values() for f in r["frames"])
-    one, two = ([f["n_anchors"] for f in runs[p]["frames"]] for p in (False, True))
+    one, two = ([(f["t_err_cm"], f["r_err_deg"]) for f in runs[p]["frames"]] for p in (False, True))
     assert one != two
     r = evaluate_depth(
         seq,
@@ -293,7 +295,17 @@ def test_method_ride_is_the_runtime_step(tmp_path):
         )
         assert f["reloc_status"] == res.status.value and f["n_anchors"] == len(res.anchors_z)
         np.testing.assert_array_equal(seen[(i, "ride")], res.depth)
+        # the pose record is the served pose against ground truth, and where it came from
+        t_err, r_err = pose_error(res.T_cw, seq[i].T_cw)
+        assert f["pose_source"] == res.pose_source
+        assert f["t_err_cm"] == pytest.approx(100 * t_err, abs=1e-9)
+        assert f["r_err_deg"] == pytest.approx(r_err, abs=1e-9)
     assert r["methods"]["ride"]["abs_rel"] is not None
+    pose = r["pose"]
+    assert pose["n"] == len(frames) and sum(v["n"] for v in pose["by_source"].values()) == len(frames)
+    assert pose["t_err_cm_median"] == pytest.approx(np.median([f["t_err_cm"] for f in r["frames"]]))
+    assert pose["relocalized_share"] == sum(f["pose_source"] == "reloc" for f in r["frames"]) / len(frames)
+    assert "pose over all 3 frames" in format_table(r)
 
 
 def test_default_prior_is_the_packaged_fastdepth(world):

@@ -16,8 +16,9 @@ from ride.data.sequence import Sequence
 from ride.errors import InvalidInputError
 from ride.eval.reloc_eval import perturb_pose
 from ride.geometry import pose_error
+from ride.reloc.matching import MatcherConfig
 from ride.render.ply import read_ply
-from ride.runtime.pipeline import QueryFrame, Runtime, SessionState
+from ride.runtime.pipeline import PipelineConfig, QueryFrame, Runtime, SessionState
 from ride.synth import generate_sequence
 
 N_FRAMES = 8
@@ -294,6 +295,22 @@ class TestTrackingBetweenRelocalizations:
         err = {s: [pose_error(r.T_cw, seq[r.index].T_cw)[0] for r in results if r.pose_source == s] for s in sources}
         assert np.median(err["track"]) < np.median(err["reloc"]) + 0.02, err
 
+    def test_reloc_phase_brings_the_first_scheduled_relocalization_early(self, runtime, seq):
+        """Phase p: the first scheduled relocalization is frame reloc_interval − (p mod interval)
+        instead of reloc_interval; frame 0 relocalizes either way. A negative or fractional phase
+        is refused."""
+        cam, interval = seq.camera, runtime.config.tracking.reloc_interval
+        for phase in (3, interval - 1, 2 * interval + 3):
+            state = runtime.new_session("room", cam.K, cam.width, cam.height, reloc_phase=phase)
+            results, _ = _run(runtime, seq, range(N_FRAMES), state)
+            scheduled = [r.index for r in results if "scheduled" in r.message]
+            assert results[0].pose_source == "reloc" and scheduled[:1] == [interval - phase % interval], [
+                (r.index, r.pose_source, r.message) for r in results
+            ]
+        for bad in (-1, 2.5):
+            with pytest.raises(InvalidInputError, match="reloc_phase"):
+                runtime.new_session("room", cam.K, cam.width, cam.height, reloc_phase=bad)
+
     def test_paper_preset_relocalizes_every_frame(self, seq):
         from ride.config import load_config
 
@@ -353,3 +370,23 @@ class TestTrackingBetweenRelocalizations:
         np.savez(buf, **arrays)
         with pytest.raises(InvalidInputError, match=word):
             runtime.restore(buf.getvalue())
+
+
+def test_threads_size_every_onnx_session_and_none_spins(seq):
+    """``threads`` reaches the prior, XFeat and the calibrator sessions; each one's intra-op pool
+    sleeps between runs (a spinning pool burns the cores the other stages and sessions need)."""
+    rt = Runtime({"room": read_ply(Path(seq.root) / "map.ply")}, prior="fastdepth", matcher="xfeat_mnn", threads=1)
+    sessions = {"prior": rt.prior._session, "xfeat": rt.matcher.session, "calibrator": rt.calibrator._session}
+    for name, sess in sessions.items():
+        opts = sess.get_session_options()
+        assert opts.intra_op_num_threads == 1, name
+        assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "0", name
+    # a matcher setting of its own wins over the runtime's
+    own = Runtime(
+        {"room": read_ply(Path(seq.root) / "map.ply")},
+        prior="map",
+        matcher="xfeat_mnn",
+        config=PipelineConfig(matcher=MatcherConfig(onnx_threads=2)),
+        threads=1,
+    )
+    assert own.matcher.session.get_session_options().intra_op_num_threads == 2

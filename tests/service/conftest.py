@@ -75,8 +75,8 @@ class GatedRuntime:
         self.entered = 0
         self._cond = threading.Condition()
 
-    def new_session(self, *args) -> SessionState:
-        return self.inner.new_session(*args)
+    def new_session(self, *args, **kw) -> SessionState:
+        return self.inner.new_session(*args, **kw)
 
     def step(self, frame: QueryFrame, state: SessionState):
         with self._cond:

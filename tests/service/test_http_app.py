@@ -25,7 +25,8 @@ from service.sessions import SessionManager
 
 @pytest.fixture(scope="module")
 def manager(runtime):
-    m = SessionManager(runtime, max_sessions=8, max_queued_frames=4).start()
+    # every route on the schedule of a route run alone, so results compare with direct steps
+    m = SessionManager(runtime, max_sessions=8, max_queued_frames=4, reloc_phases=False).start()
     yield m
     m.stop()
 

@@ -9,6 +9,7 @@ import time
 import pytest
 
 from ride.errors import InvalidInputError
+from ride.runtime.pipeline import SessionState
 from service.codec import DepthEncoding
 from service.errors import (
     FrameDroppedError,
@@ -235,8 +236,8 @@ class _Overlap:
         self.active = self.max_active = 0
         self.started: list[int] = []
 
-    def new_session(self, *args):
-        return self.inner.new_session(*args)
+    def new_session(self, *args, **kw):
+        return self.inner.new_session(*args, **kw)
 
     def step(self, frame, state):
         with self._lock:
@@ -323,3 +324,21 @@ def test_a_session_closed_while_its_frame_waits_for_a_slot_runs_no_step(gated, s
     assert "result" in ba and isinstance(bb["error"], SessionClosedError)
     assert gated.entered == 1  # b's frame never stepped
     assert m.process(a, frames[1]).result.index == 1  # the slot was given back
+
+
+def test_sessions_of_one_replica_get_successive_reloc_phases(runtime, seq, frames):
+    """Routes created on one replica get relocalization phases 0, 1, 2, … (Runtime.new_session's
+    reloc_phase, modulo the interval), which their state holds through the first relocalization,
+    so routes started together relocalize on different frames (the schedule itself:
+    tests/runtime/test_pipeline.py, test_reloc_phase_brings_the_first_scheduled_relocalization_early)."""
+    m = SessionManager(runtime)
+    interval = runtime.config.tracking.reloc_interval
+    sids = [_create(m, seq) for _ in range(interval + 2)]
+    for k, sid in enumerate(sids):
+        assert m.process(sid, frames[0]).result.pose_source == "reloc"
+        assert SessionState.from_bytes(m.snapshot(sid).state).since_reloc == k % interval
+    # reloc_phases=False: every route on the schedule of a route run alone
+    m = SessionManager(runtime, reloc_phases=False)
+    for sid in [_create(m, seq) for _ in range(3)]:
+        m.process(sid, frames[0])
+        assert SessionState.from_bytes(m.snapshot(sid).state).since_reloc == 0
