@@ -5,3 +5,5 @@ The core library. It never imports torch, ``service``, ``models`` or ``export`` 
 """
 
 __version__ = "0.1.0"
+# the wire API this package serves: proto package ride.v1, HTTP /v1 (tests/test_cli.py checks the proto)
+API_VERSION = "ride.v1"

@@ -351,6 +351,36 @@ def _version() -> str:
         return __version__
 
 
+def version_report() -> str:
+    """``ride --version``: the package, the weights it ships (sha256 prefixes, what a snapshot's
+    identity and the service's /v1/info report in full), the wire API and the state format."""
+    from ride import API_VERSION
+    from ride.onnx_session import file_sha256
+    from ride.paths import ARTIFACTS
+    from ride.runtime.state import STATE_VERSION
+
+    lines = [f"ride {_version()} ({DISTRIBUTION})"]
+    for name, path in (
+        ("calibrator", ARTIFACTS / "calibrator" / "calibrator.onnx"),
+        ("prior", ARTIFACTS / "prior" / "fastdepth_224.onnx"),
+        ("matcher", ARTIFACTS / "xfeat" / "xfeat_backbone.onnx"),
+    ):
+        digest = file_sha256(path)[:12] if path.is_file() else "missing"
+        lines.append(f"{name:<11}{path.name}  sha256 {digest}")
+    api = f"{API_VERSION} (gRPC package, HTTP /v1)"
+    lines += [f"{'api':<11}{api}", f"{'state':<11}session snapshot format v{STATE_VERSION}"]
+    return "\n".join(lines)
+
+
+class _VersionAction(argparse.Action):
+    def __init__(self, option_strings, dest, **kw):
+        super().__init__(option_strings, dest, nargs=0, help="the package, weights, API and state versions; exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_report())
+        parser.exit()
+
+
 def build_parser(plugins: Mapping[tuple[str, ...], Command | Exception] | None = None) -> argparse.ArgumentParser:
     """The core commands, and a placeholder for each contributed one (``ride.commands``) so that
     ``ride --help`` lists it; ``main`` hands those to their package before parsing."""
@@ -368,7 +398,7 @@ def build_parser(plugins: Mapping[tuple[str, ...], Command | Exception] | None =
         "pip install -e . declares them (serve, demo, train, export, ...)",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    p.add_argument("--version", action=_VersionAction)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("synth", help="generate a synthetic world, its degraded map and a route")

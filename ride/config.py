@@ -249,9 +249,22 @@ class ServerSettings(_Section):
     api_keys: tuple[str, ...] = Field(
         (), repr=False, description="accepted API keys, comma-separated; empty = no authentication"
     )
+    api_keys_file: Path | None = Field(
+        None,
+        description="file of accepted API keys, one per line (blank lines and # comments skipped), "
+        "added to api_keys: keys out of the command line and the environment (a mounted secret)",
+    )
     tls_cert_file: Path | None = Field(None, description="PEM certificate chain; with tls_key_file enables TLS")
     tls_key_file: Path | None = Field(None, description="PEM private key of tls_cert_file")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="root log level")
+    log_format: Literal["text", "json"] = Field(
+        "text", description="log lines: text (for a terminal) | json (one JSON object a line, for a log pipeline)"
+    )
+    otlp_endpoint: str | None = Field(
+        None,
+        description="OTLP/HTTP traces endpoint (e.g. http://collector:4318/v1/traces); none = "
+        "$OTEL_EXPORTER_OTLP_TRACES_ENDPOINT or $OTEL_EXPORTER_OTLP_ENDPOINT when set, else no export",
+    )
 
     @field_validator("maps", mode="before")
     @classmethod
@@ -289,10 +302,29 @@ class ServerSettings(_Section):
             raise ValueError("an API key is empty")
         return value
 
+    @field_validator("log_format", mode="before")
+    @classmethod
+    def _lower(cls, value: Any) -> Any:
+        return value.lower() if isinstance(value, str) else value
+
     @field_validator("log_level", mode="before")
     @classmethod
     def _upper(cls, value: Any) -> Any:
         return value.upper() if isinstance(value, str) else value
+
+    @model_validator(mode="after")
+    def _keys_from_file(self) -> ServerSettings:
+        if self.api_keys_file is None:
+            return self
+        try:
+            text = self.api_keys_file.read_text()
+        except OSError as e:
+            raise ValueError(f"api_keys_file {self.api_keys_file}: {e.strerror or e}") from None
+        keys = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+        if not keys:
+            raise ValueError(f"api_keys_file {self.api_keys_file} holds no key")
+        object.__setattr__(self, "api_keys", tuple(dict.fromkeys((*self.api_keys, *keys))))
+        return self
 
     @model_validator(mode="after")
     def _tls_pair(self) -> ServerSettings:

@@ -1,7 +1,10 @@
 """The one place where inputs are checked before core code trusts them: images, poses,
-intrinsics, depth maps, and array shapes in general (``check_shape``, after kornia's
-KORNIA_CHECK_SHAPE). Every check raises ``InvalidInputError`` naming the argument and quoting
-shapes and values, never whole arrays.
+intrinsics, depth maps, frame sizes, timestamps, and array shapes in general (``check_shape``,
+after kornia's KORNIA_CHECK_SHAPE). Every check raises ``InvalidInputError`` naming the argument
+and quoting shapes and values, never whole arrays.
+
+The limits below are the ones every transport enforces; the HTTP schema (``service.http_models``)
+states them from these constants, and gRPC requests meet the same checks in the runtime.
 
 Stage entry points (``relocalize``, ``render``, a prior's ``run``, ``compute_flow``, a matcher's
 ``match``) call these once; helpers behind an entry point trust what it checked.
@@ -13,7 +16,15 @@ import numpy as np
 
 from ride.errors import InvalidInputError
 
-MIN_IMAGE_SIDE_PX = 16  # smaller frames carry too few pixels for matching, flow or the prior
+# Each side of a frame: at least 16 px (fewer carry too few pixels for flow or the prior; a frame
+# matched against a map needs the matcher's ride.reloc.matching.base.MIN_IMAGE_SIDE_PX, 32) and at
+# most 8192 px, refused before anything is allocated (a 30 kB PNG can claim 30000x30000 px, 2.7 GB
+# decoded; 8192 covers 4K and 8K-wide cameras).
+MIN_IMAGE_SIDE_PX = 16
+MAX_IMAGE_SIDE_PX = 8192
+# Timestamps travel as protobuf int64 over gRPC; HTTP accepts the same range.
+TIMESTAMP_NS_MIN = -(2**63)
+TIMESTAMP_NS_MAX = 2**63 - 1
 ORTHONORMAL_TOL = 1e-4  # |R^T R - I|_max; float32 poses written with 6-7 digits pass, garbage fails
 
 
@@ -61,6 +72,28 @@ def validate_rgb(image: np.ndarray, name: str = "image", *, min_side_px: int = M
     return image
 
 
+def validate_frame_size(
+    width: object, height: object, name: str = "frame", *, min_side_px: int = MIN_IMAGE_SIDE_PX
+) -> tuple[int, int]:
+    """Integers with ``min_side_px`` ≤ width, height ≤ MAX_IMAGE_SIDE_PX. Returns (width, height)."""
+    ok = all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) for n in (width, height))
+    if not ok or not all(min_side_px <= n <= MAX_IMAGE_SIDE_PX for n in (width, height)):
+        raise InvalidInputError(
+            f"{name} width and height must be integers in {min_side_px}..{MAX_IMAGE_SIDE_PX} px, "
+            f"got {width!r}x{height!r}"
+        )
+    return int(width), int(height)
+
+
+def validate_timestamp_ns(ts: object, name: str = "timestamp_ns") -> int:
+    """An integer in int64's range, TIMESTAMP_NS_MIN..TIMESTAMP_NS_MAX. Returns it as int."""
+    if isinstance(ts, bool) or not isinstance(ts, (int, np.integer)):
+        raise InvalidInputError(f"{name} must be an integer, got {type(ts).__name__}")
+    if not TIMESTAMP_NS_MIN <= ts <= TIMESTAMP_NS_MAX:
+        raise InvalidInputError(f"{name} {int(ts)} is outside int64 ({TIMESTAMP_NS_MIN}..{TIMESTAMP_NS_MAX})")
+    return int(ts)
+
+
 def validate_mask(mask: np.ndarray, shape: tuple[int, int], name: str = "mask") -> np.ndarray:
     """bool [H, W] with (H, W) = ``shape``."""
     if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_:
@@ -95,10 +128,12 @@ def validate_pose(T: np.ndarray, name: str = "T_cw") -> np.ndarray:
     if not np.all(np.isfinite(T)):
         raise InvalidInputError(f"{name} has non-finite entries")
     R = T[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
-    if err > ORTHONORMAL_TOL or np.linalg.det(R) < 0:
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries: inf, refused below
+        err = float(np.abs(R.T @ R - np.eye(3)).max())
+        det = float(np.linalg.det(R))
+    if not err <= ORTHONORMAL_TOL or not det > 0:
         raise InvalidInputError(
-            f"{name} rotation is not orthonormal with det +1 (max |RᵀR − I| = {err:.2e}, det = {np.linalg.det(R):.4f})"
+            f"{name} rotation is not orthonormal with det +1 (max |RᵀR − I| = {err:.2e}, det = {det:.4f})"
         )
     if np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
         raise InvalidInputError(f"{name} last row must be [0 0 0 1], got {T[3].tolist()}")
@@ -109,13 +144,15 @@ def validate_K(K: np.ndarray, width: int, height: int) -> np.ndarray:
     """Check intrinsics against the image they travel with: positive focal lengths, principal
     point inside the image, zero skew, last row 0 0 1. Returns K as float64."""
     K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+    if K.shape != (3, 3):
         raise InvalidInputError(f"K must be a finite 3x3 matrix, got shape {K.shape}")
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not np.all(np.isfinite(K)):
+        raise InvalidInputError(f"K must be a finite 3x3 matrix, got fx={fx:g} fy={fy:g} cx={cx:g} cy={cy:g}")
     if width <= 0 or height <= 0:
         raise InvalidInputError(f"image size must be positive, got {width}x{height}")
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     if fx <= 0 or fy <= 0:
-        raise InvalidInputError(f"K focal lengths must be > 0, got fx={fx:g} fy={fy:g}")
+        raise InvalidInputError(f"K focal lengths fx, fy must be > 0, got fx={fx:g} fy={fy:g}")
     if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
         raise InvalidInputError(f"K principal point ({cx:g}, {cy:g}) lies outside a {width}x{height} image")
     if K[0, 1] != 0 or K[1, 0] != 0 or np.abs(K[2] - [0, 0, 1]).max() > 1e-12:

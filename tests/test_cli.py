@@ -366,7 +366,19 @@ def test_help_lists_every_command_and_version_prints(capsys):
     assert all(re.search(rf"^    {c}\b", text, re.M) for c in ("calibrator", "prior", "xfeat")), text
     with pytest.raises(SystemExit) as e:
         main(["--version"])
-    assert e.value.code == 0 and re.fullmatch(r"ride \d+\.\d+\.\d+\S*\n", capsys.readouterr().out)
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and re.match(r"ride \d+\.\d+\.\d+\S* \(ride-depth\)\n", out), out
+    # the shipped weights by sha256 prefix (those of the runtime's identity), the API, the state format
+    from ride.onnx_session import file_sha256
+    from ride.paths import ARTIFACTS
+    from ride.runtime.state import STATE_VERSION
+
+    for name, path in (("calibrator", "calibrator/calibrator.onnx"), ("matcher", "xfeat/xfeat_backbone.onnx")):
+        assert re.search(rf"^{name} +\S+ +sha256 {file_sha256(ARTIFACTS / path)[:12]}$", out, re.M), out
+    from service._gen import ride_pb2
+
+    assert re.search(rf"^api +{re.escape(ride_pb2.DESCRIPTOR.package)} ", out, re.M), out  # the proto's own package
+    assert f"format v{STATE_VERSION}" in out
 
 
 def test_every_contributed_command_names_a_real_function_and_extra():

@@ -241,6 +241,28 @@ def test_api_keys_are_never_printed():
     assert "secret-key-123" not in text and "# api_keys = <1 key, not shown>" in text
 
 
+def test_api_keys_from_a_file_join_the_others_and_are_never_printed(tmp_path):
+    """RIDE_API_KEYS_FILE (a mounted secret): one key a line, blank lines and # comments skipped,
+    added to api_keys without duplicates; an unreadable or empty file stops start-up naming it."""
+    f = tmp_path / "keys"
+    f.write_text("# fleet\nfile-key-0001\n\n  file-key-0002  \nenv-key-00001\n")
+    cfg = load_config(environ={"RIDE_API_KEYS_FILE": str(f), "RIDE_API_KEYS": "env-key-00001"})
+    assert cfg.server.api_keys == ("env-key-00001", "file-key-0001", "file-key-0002") and cfg.server.auth_enabled
+    text = format_config(cfg)
+    assert "file-key" not in text and "# api_keys = <3 keys, not shown>" in text
+    (tmp_path / "empty").write_text("# nothing yet\n\n")
+    for path, why in ((tmp_path / "nope", "No such file"), (tmp_path / "empty", "holds no key")):
+        with pytest.raises(ConfigError, match=rf"RIDE_API_KEYS_FILE.*{path.name}.*{why}"):
+            load_config(environ={"RIDE_API_KEYS_FILE": str(path)})
+
+
+def test_log_format_is_text_or_json():
+    assert load_config(environ={}).server.log_format == "text"
+    assert load_config(environ={"RIDE_LOG_FORMAT": "JSON"}).server.log_format == "json"
+    with pytest.raises(ConfigError, match="log_format"):
+        load_config(environ={"RIDE_LOG_FORMAT": "xml"})
+
+
 def test_server_settings_are_the_server_section():
     s = ServerSettings(max_sessions=2, max_message_mb=4.0, warmup=False)
     assert s.max_message_bytes == 4 * 2**20 and not s.tls and not s.auth_enabled

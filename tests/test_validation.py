@@ -4,13 +4,19 @@ import pytest
 from ride.errors import InvalidInputError
 from ride.geometry import make_K
 from ride.validation import (
+    MAX_IMAGE_SIDE_PX,
+    MIN_IMAGE_SIDE_PX,
+    TIMESTAMP_NS_MAX,
+    TIMESTAMP_NS_MIN,
     check_shape,
     validate_depth,
     validate_frame,
+    validate_frame_size,
     validate_K,
     validate_mask,
     validate_pose,
     validate_rgb,
+    validate_timestamp_ns,
 )
 
 
@@ -109,6 +115,37 @@ class TestValidatePose:
         bad[3, 0] = 1.0
         with pytest.raises(InvalidInputError, match="last row"):
             validate_pose(bad)
+
+
+class TestValidateFrameSize:
+    def test_accepts_the_bounds(self):
+        assert validate_frame_size(np.int64(MIN_IMAGE_SIDE_PX), MAX_IMAGE_SIDE_PX) == (16, 8192)
+        assert validate_frame_size(32, 32, min_side_px=32) == (32, 32)
+
+    def test_rejects_naming_the_limits(self):
+        for w, h in ((15, 16), (16, MAX_IMAGE_SIDE_PX + 1), (100_000, 100_000), (0, 0), (-16, 16)):
+            with pytest.raises(
+                InvalidInputError, match=rf"camera width and height must be integers in 16\.\.8192 px, got {w}x{h}"
+            ):
+                validate_frame_size(w, h, "camera")
+        for w, h in ((16.0, 16), ("64", 64), (True, 64)):
+            with pytest.raises(InvalidInputError, match="must be integers in 16..8192"):
+                validate_frame_size(w, h)
+        with pytest.raises(InvalidInputError, match=r"in 32\.\.8192 px, got 31x64"):
+            validate_frame_size(31, 64, min_side_px=32)
+
+
+class TestValidateTimestamp:
+    def test_int64_range(self):
+        assert (TIMESTAMP_NS_MIN, TIMESTAMP_NS_MAX) == (-(2**63), 2**63 - 1)
+        for ts in (TIMESTAMP_NS_MIN, 0, TIMESTAMP_NS_MAX, np.int64(7)):
+            assert validate_timestamp_ns(ts) == int(ts)
+        for ts in (2**63, 2**70, -(2**63) - 1):
+            with pytest.raises(InvalidInputError, match=rf"timestamp_ns {ts} is outside int64"):
+                validate_timestamp_ns(ts)
+        for ts in (1.0, "5", True, None):
+            with pytest.raises(InvalidInputError, match="timestamp_ns must be an integer"):
+                validate_timestamp_ns(ts)
 
 
 class TestValidateK:

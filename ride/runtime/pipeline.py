@@ -20,6 +20,7 @@ the output keeps the prior's full-resolution structure.
 
 from __future__ import annotations
 
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -30,6 +31,7 @@ import cv2
 import numpy as np
 
 from ride.calibrate.calibrator import ONNX_NAME as CALIBRATOR_ONNX
+from ride.calibrate.calibrator import STATE_FIELDS as CALIBRATOR_STATE_FIELDS
 from ride.calibrate.calibrator import CalibratorRuntime
 from ride.errors import InvalidInputError
 from ride.flow import FlowConfig, FlowResult, compute_flow, detect_cut
@@ -39,12 +41,21 @@ from ride.prior import DEFAULT_PRIOR, make_prior
 from ride.prior.base import FrameContext, PriorOutput, resolve_prior_spec
 from ride.reloc import Anchors, LocalizerConfig, RelocResult, RelocStatus, relocalize
 from ride.reloc.matching import DEFAULT_MATCHER, MatcherConfig, make_matcher
+from ride.reloc.matching.base import MIN_IMAGE_SIDE_PX as MIN_MATCH_SIDE_PX
 from ride.reloc.pnp import PoseQuality
 from ride.reloc.tracking import TrackingConfig, plan, seed_points, surface_anchors, to_gray, track_anchors
 from ride.render.gaussians import GaussianMap
+from ride.robot.camera import CameraModel, Rectifier, make_rectifier
 from ride.runtime.identity import ServedIdentity, identify
 from ride.runtime.state import STATE_FORMAT, STATE_VERSION, SessionState  # noqa: F401 (re-exported)
-from ride.validation import validate_K, validate_pose, validate_rgb
+from ride.validation import (
+    MIN_IMAGE_SIDE_PX,
+    validate_frame_size,
+    validate_K,
+    validate_pose,
+    validate_rgb,
+    validate_timestamp_ns,
+)
 
 PACKAGED_CALIBRATOR = ARTIFACTS / "calibrator"
 SERVING_RENDER_SCALE = 0.6
@@ -99,6 +110,8 @@ class FrameResult:
     relocalized: bool = True  # True when this frame ran render + match + PnP against the map
     pose_source: str = "reloc"  # reloc | track (anchors tracked from the last frame) | given (caller) | coarse
     cpu_ms: dict[str, float] = field(default_factory=dict)  # thread CPU per stage, same keys as timings_ms
+    rectified: bool = False  # the frame was undistorted (the session has lens distortion): pose, anchors
+    # and depth are in the rectified camera, K without distortion
     prior: PriorOutput | None = None  # this frame's P_t, floor mask and R_t at [H, W] (what the calibrator saw)
     flow: FlowResult | None = None  # b_t to the previous frame at the working size, None when not used
 
@@ -150,53 +163,109 @@ class Runtime:
         # relocalization or tracking (numba, OpenCV and onnxruntime release the GIL); shared by all
         # sessions, each step waits for its own jobs
         self._side = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ride-side") if config.overlap else None
+        self._rectifiers: dict[tuple, Rectifier] = {}  # by camera (Runtime.rectifier)
+        self._rectifiers_lock = threading.Lock()
 
     def new_session(
-        self, map_id: str | None, K: np.ndarray, width: int, height: int, *, reloc_phase: int = 0
+        self,
+        map_id: str | None,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        *,
+        reloc_phase: int = 0,
+        distortion_model: str = "",
+        distortion: np.ndarray | None = None,
     ) -> SessionState:
         """The state at the start of a route on map ``map_id`` with frames of width×height and K.
         ``map_id`` is None only on a runtime without maps, whose frames bring their own anchors.
+        Each side must lie in MIN_MATCH_SIDE_PX..MAX_IMAGE_SIDE_PX on a map (its frames are
+        matched against renders), MIN_IMAGE_SIDE_PX..MAX_IMAGE_SIDE_PX without one, and K must fit
+        the size (``ride.validation``); every transport creates its sessions here.
 
         ``reloc_phase`` (≥ 0, taken modulo tracking.reloc_interval) brings the route's first
         scheduled relocalization that many frames early, so that routes started together do not
         relocalize on the same frames: a replica numbers its sessions' phases 0, 1, 2, …
-        (service.sessions)."""
+        (service.sessions).
+
+        ``distortion_model`` and ``distortion`` are the lens distortion of the frames as ROS
+        CameraInfo states it (``ride.robot.camera``: plumb_bob, rational_polynomial, equidistant);
+        with non-zero coefficients every frame is undistorted to K before the step (the maps are
+        computed once, ``rectifier``) and every result is in that rectified camera."""
         if map_id is None and self.maps:
             raise InvalidInputError(f"a session needs a map; this runtime has {sorted(self.maps)}")
         if map_id is not None and map_id not in self.maps:
             raise InvalidInputError(f"unknown map {map_id!r}; this runtime has {sorted(self.maps)}")
-        if not (
-            isinstance(width, (int, np.integer))
-            and isinstance(height, (int, np.integer))
-            and width >= 16
-            and height >= 16
-        ):
-            raise InvalidInputError(f"frame size must be integers >= 16, got {width}x{height}")
+        min_side = MIN_MATCH_SIDE_PX if map_id is not None else MIN_IMAGE_SIDE_PX
+        width, height = validate_frame_size(width, height, "session frame", min_side_px=min_side)
         if not (isinstance(reloc_phase, (int, np.integer)) and reloc_phase >= 0):
             raise InvalidInputError(f"reloc_phase must be an integer >= 0, got {reloc_phase!r}")
-        K = validate_K(K, int(width), int(height))
+        K = validate_K(K, width, height)
+        D = None
+        if distortion is not None and np.any(np.asarray(distortion, np.float64) != 0):
+            camera = CameraModel(K=K, D=distortion, distortion_model=distortion_model, width=width, height=height)
+            D, distortion_model = camera.D, camera.distortion_model
         return SessionState(
             map_id=map_id,
             K=K,
-            width=int(width),
-            height=int(height),
+            width=width,
+            height=height,
             identity=self.identity.for_session(map_id),
             prior_state=self.prior.init_state(),
             calibrator=self.calibrator.init_state(),
             since_reloc=int(reloc_phase) % self.config.tracking.reloc_interval,  # held until the first refined pose
+            distortion_model=distortion_model if D is not None else "",
+            distortion=D,
         )
 
     def check_state(self, state: SessionState) -> SessionState:
         """Refuse a decoded snapshot this runtime cannot continue, before any session exists: an
-        unknown map or a bad frame size or K (InvalidInputError), other weights or another map
-        (IdentityMismatchError naming each field that differs). Returns ``state``."""
+        unknown map, a frame size or K ``new_session`` would refuse, a previous image or
+        calibrator state of other shapes than this runtime's (InvalidInputError: the frames after
+        would all fail), other weights or another map (IdentityMismatchError naming each field
+        that differs). Returns ``state``."""
         if (state.map_id is None) != (not self.maps) or (state.map_id is not None and state.map_id not in self.maps):
             raise InvalidInputError(f"session state is on map {state.map_id!r}; this runtime has {sorted(self.maps)}")
         self.identity.check(state.identity, state.map_id)
-        if state.width < 16 or state.height < 16:
-            raise InvalidInputError(f"session state has frame size {state.width}x{state.height}; at least 16x16")
+        min_side = MIN_MATCH_SIDE_PX if state.map_id is not None else MIN_IMAGE_SIDE_PX
+        validate_frame_size(state.width, state.height, "session state frame", min_side_px=min_side)
         validate_K(state.K, state.width, state.height)
+        Wc, Hc = self.working_size
+        if state.prev_image is not None and (
+            state.prev_image.dtype != np.uint8 or state.prev_image.shape != (Hc, Wc, 3)
+        ):
+            raise InvalidInputError(
+                f"session state prev_image is {state.prev_image.dtype} {state.prev_image.shape}; this runtime's "
+                f"working size needs uint8 {(Hc, Wc, 3)}"
+            )
+        if state.calibrator is not None:
+            want = self.calibrator.init_state()
+            got = {f: getattr(state.calibrator, f).shape for f in CALIBRATOR_STATE_FIELDS}
+            need = {f: getattr(want, f).shape for f in CALIBRATOR_STATE_FIELDS}
+            if got != need:
+                raise InvalidInputError(
+                    f"session state calibrator arrays are {got}; this runtime's calibrator needs {need}"
+                )
         return state
+
+    def rectifier(self, state: SessionState) -> Rectifier:
+        """The undistortion of a session's camera (its K, distortion model and coefficients) to the
+        same K without distortion, computed once per camera and shared by its sessions."""
+        key = (state.distortion_model, state.distortion.tobytes(), state.K.tobytes(), state.width, state.height)
+        with self._rectifiers_lock:
+            r = self._rectifiers.get(key)
+            if r is None:
+                camera = CameraModel(
+                    K=state.K,
+                    D=state.distortion,
+                    distortion_model=state.distortion_model,
+                    width=state.width,
+                    height=state.height,
+                )
+                r = self._rectifiers[key] = make_rectifier(camera)
+                while len(self._rectifiers) > 64:  # a bound: cameras of sessions long gone
+                    self._rectifiers.pop(next(iter(self._rectifiers)))
+            return r
 
     def restore(self, data: bytes) -> SessionState:
         """``SessionState.from_bytes`` checked by ``check_state``: a snapshot this runtime may continue."""
@@ -222,9 +291,7 @@ def check_frame(frame: QueryFrame, state: SessionState) -> tuple[np.ndarray, np.
             f"image is {image.shape[1]}x{image.shape[0]}, the session's frames are {state.width}x{state.height}"
         )
     T = validate_pose(frame.T_cw_coarse, "T_cw_coarse")
-    ts = frame.timestamp_ns
-    if isinstance(ts, bool) or not isinstance(ts, (int, np.integer)):
-        raise InvalidInputError(f"timestamp_ns must be an integer, got {type(ts).__name__}")
+    ts = validate_timestamp_ns(frame.timestamp_ns)
     if state.last_timestamp_ns is not None and int(ts) <= state.last_timestamp_ns:
         raise InvalidInputError(f"timestamp_ns {int(ts)} does not increase (last frame: {state.last_timestamp_ns})")
     return image, T, int(ts)
@@ -252,6 +319,9 @@ def step(
     else from relocalization against the map; ``FrameResult.pose_source`` says which."""
     t_start, c_start = time.perf_counter(), time.process_time()
     image, T_coarse, ts = check_frame(frame, state)
+    rectified = state.distortion is not None
+    if rectified:  # the session's maps, computed once; everything below is in the rectified camera
+        image = runtime.rectifier(state).rectify(image)
     if anchors is None and state.map_id is None:
         raise InvalidInputError("this session has no map: each frame must bring its anchors")
     gmap = runtime.maps.get(state.map_id) if state.map_id is not None else None
@@ -341,6 +411,7 @@ def step(
         relocalized=source == "reloc",
         pose_source=source if reloc.ok else "coarse",
         cpu_ms=cpu,
+        rectified=rectified,
         prior=prior_out,
         flow=flow,
     )

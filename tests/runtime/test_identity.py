@@ -162,7 +162,7 @@ class TestSnapshotIdentity:
         assert state.identity.calibrator == runtime.identity.calibrator.sha256
         with np.load(io.BytesIO(blob)) as z:  # the identity is in the header, readable without RIDE
             header = json.loads(z["header"].tobytes())
-        assert header["version"] == STATE_VERSION == 3
+        assert header["version"] == STATE_VERSION == 4
         assert header["identity"] == state.identity.to_dict()
         assert SessionState.from_bytes(state.to_bytes()).identity == state.identity
         restored = runtime.restore(blob)
@@ -225,7 +225,7 @@ class TestSnapshotIdentity:
             SessionState.from_bytes(with_header(identity=...))
         with pytest.raises(InvalidInputError, match="identity calibrator must be a non-empty string"):
             SessionState.from_bytes(with_header(identity={**header["identity"], "calibrator": 7}))
-        with pytest.raises(InvalidInputError, match="invalid width='160'"):
+        with pytest.raises(InvalidInputError, match="session state width and height must be integers in 16..8192"):
             SessionState.from_bytes(with_header(width="160"))
 
     def test_state_identity_round_trips_and_compares_by_field(self, runtime):

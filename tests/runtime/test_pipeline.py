@@ -15,7 +15,7 @@ import pytest
 from ride.data.sequence import Sequence
 from ride.errors import InvalidInputError
 from ride.eval.reloc_eval import perturb_pose
-from ride.geometry import pose_error
+from ride.geometry import make_K, pose_error
 from ride.reloc.matching import MatcherConfig
 from ride.render.ply import read_ply
 from ride.runtime.pipeline import PipelineConfig, QueryFrame, Runtime, SessionState
@@ -143,6 +143,20 @@ def test_unknown_map_and_bad_session_size(runtime, seq):
         runtime.new_session("nope", seq.camera.K, 320, 240)
     with pytest.raises(InvalidInputError):
         runtime.new_session("room", seq.camera.K, 8, 240)
+
+
+def test_session_size_limits_name_the_range(runtime, seq):
+    """On a map each side is 32..8192 px (frames are matched against renders); the cap holds for
+    every transport because every transport creates its sessions here."""
+    for w, h in ((31, 240), (320, 31), (8193, 240), (100_000, 100_000)):
+        K = make_K(100.0, 100.0, min(w, 320) / 2 - 0.5, min(h, 240) / 2 - 0.5)
+        with pytest.raises(
+            InvalidInputError, match=rf"session frame width and height must be integers in 32\.\.8192 px, got {w}x{h}"
+        ):
+            runtime.new_session("room", K, w, h)
+    for w, h in ((32, 32), (8192, 8192)):
+        state = runtime.new_session("room", make_K(100.0, 100.0, 15.5, 15.5), w, h)
+        assert (state.width, state.height) == (w, h)
 
 
 def test_interleaved_sessions_share_one_runtime(runtime, seq):
