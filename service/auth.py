@@ -1,6 +1,8 @@
 """Optional API keys and TLS for the gRPC server (docs/service.md, "Access").
 
-Keys: a client sends its key in the gRPC metadata ``x-api-key``. With keys configured, every
+Keys: a client sends its key in the gRPC metadata ``x-api-key`` or as ``authorization: Bearer
+KEY`` (what most clients and gateways send; ``x-api-key`` wins when both are present). With keys
+configured, every
 ``ride.v1.Ride`` call without a key or with an unknown one is answered UNAUTHENTICATED by a
 server interceptor before its request is even parsed; the health service stays open (load
 balancer and Kubernetes probes carry no key). A session belongs to the key that created it:
@@ -60,11 +62,21 @@ class ApiKeys:
         return owner_id(presented) if hit else None
 
 
+AUTHORIZATION = "authorization"
+BEARER = "bearer "
+KEY_SOURCES = f"{API_KEY_HEADER!r} or 'authorization: Bearer'"
+
+
 def _presented_key(metadata: Iterable[tuple[str, str | bytes]] | None) -> str | None:
+    """The key a call presents: ``x-api-key``, else the token of ``authorization: Bearer``."""
+    bearer = None
     for k, v in metadata or ():
+        v = v.decode(errors="replace") if isinstance(v, bytes) else v
         if k == API_KEY_HEADER:
-            return v.decode(errors="replace") if isinstance(v, bytes) else v
-    return None
+            return v
+        if k == AUTHORIZATION and bearer is None and v[: len(BEARER)].lower() == BEARER:
+            bearer = v[len(BEARER) :].strip()
+    return bearer
 
 
 def _deny(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
@@ -84,7 +96,8 @@ def _deny(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler
 
 
 class ApiKeyInterceptor(grpc.ServerInterceptor):
-    """UNAUTHENTICATED for a ``ride.v1.Ride`` call whose ``x-api-key`` is missing or unknown."""
+    """UNAUTHENTICATED for a ``ride.v1.Ride`` call whose key (``x-api-key`` or ``authorization:
+    Bearer``) is missing or unknown."""
 
     def __init__(self, keys: ApiKeys):
         self.keys = keys
@@ -96,7 +109,7 @@ class ApiKeyInterceptor(grpc.ServerInterceptor):
         presented = _presented_key(handler_call_details.invocation_metadata)
         if self.keys.match(presented) is None:
             why = "missing" if not presented else "not a valid key"
-            return _deny(handler, f"metadata {API_KEY_HEADER!r} is {why}")
+            return _deny(handler, f"API key (metadata {KEY_SOURCES}) is {why}")
         return handler
 
 
@@ -108,7 +121,7 @@ def owner_of_for(keys: ApiKeys) -> Callable[[grpc.ServicerContext], str | None]:
     def owner_of(context: grpc.ServicerContext) -> str | None:
         owner = keys.match(_presented_key(context.invocation_metadata()))
         if owner is None:  # the interceptor lets no such call through; never fall back to "no owner"
-            context.abort(grpc.StatusCode.UNAUTHENTICATED, f"metadata {API_KEY_HEADER!r} is missing or invalid")
+            context.abort(grpc.StatusCode.UNAUTHENTICATED, f"API key (metadata {KEY_SOURCES}) is missing or invalid")
         return owner
 
     return owner_of

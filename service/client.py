@@ -111,12 +111,22 @@ class RideClient:
         return [map_from_proto(m) for m in self._call("ListMaps", pb.ListMapsRequest()).maps]
 
     def create_session(
-        self, map_id: str, K: np.ndarray, width: int, height: int, *, options: SessionOptions = SessionOptions()
+        self,
+        map_id: str,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        *,
+        options: SessionOptions = SessionOptions(),
+        distortion_model: str = "",
+        distortion: tuple[float, ...] = (),
     ) -> SessionInfo:
-        """A new route; ``K`` [3, 3] px for width×height frames."""
+        """A new route; ``K`` [3, 3] px for width×height frames, with the lens distortion ROS
+        CameraInfo states (``distortion_model``, ``distortion``: the server undistorts every
+        frame and answers in the rectified camera)."""
         req = pb.CreateSessionRequest(
             map_id=map_id,
-            camera=camera_from_K(np.asarray(K, np.float64), width, height),
+            camera=camera_from_K(np.asarray(K, np.float64), width, height, distortion_model, tuple(distortion)),
             options=options_to_proto(options),
         )
         return info_from_proto(self._call("CreateSession", req))

@@ -14,18 +14,17 @@ import cv2
 import numpy as np
 
 from ride.errors import InvalidInputError
-from ride.validation import validate_pose
+from ride.validation import MAX_IMAGE_SIDE_PX, validate_pose
 
 UINT16_MAX_MM = 65535
-# Frames (and sessions) wider or taller than this are refused before anything is allocated: a
-# 30 kB PNG can claim 30000x30000 px (2.7 GB decoded). 8192 px covers 4K and 8K-wide cameras.
-MAX_FRAME_SIDE_PX = 8192
+MAX_FRAME_SIDE_PX = MAX_IMAGE_SIDE_PX  # an encoded image claiming more is refused before it is decoded
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers (not DHT/JPG/DAC)
 
 
 def check_frame_size(width: int, height: int, name: str = "frame") -> None:
-    """InvalidInputError unless 0 < width, height <= MAX_FRAME_SIDE_PX."""
+    """InvalidInputError unless 0 < width, height <= MAX_FRAME_SIDE_PX: the size an encoded image's
+    header claims, read before decoding (the decoded frame then meets the runtime's checks)."""
     if not (0 < width <= MAX_FRAME_SIDE_PX and 0 < height <= MAX_FRAME_SIDE_PX):
         raise InvalidInputError(f"{name} is {width}x{height} px; each side must be 1..{MAX_FRAME_SIDE_PX}")
 
@@ -65,6 +64,7 @@ def image_header_size(data: bytes) -> tuple[int, int] | None:
 class DepthEncoding(str, enum.Enum):
     FLOAT32_M = "FLOAT32_M"  # little-endian float32 metres, 0 = invalid
     UINT16_MM = "UINT16_MM"  # little-endian uint16 millimetres, 0 = invalid (ROS 16UC1)
+    FLOAT32_M_NAN = "FLOAT32_M_NAN"  # little-endian float32 metres, NaN = invalid (ROS 32FC1, REP 118)
 
 
 def decode_image(data: bytes) -> np.ndarray:
@@ -121,20 +121,26 @@ def encode_depth(depth: np.ndarray, valid: np.ndarray, encoding: DepthEncoding) 
     0 and invalid, so the mask always agrees with the bytes."""
     if encoding is DepthEncoding.FLOAT32_M:
         return np.ascontiguousarray(depth, "<f4").tobytes(), valid
+    if encoding is DepthEncoding.FLOAT32_M_NAN:
+        return np.where(valid, depth, np.float32(np.nan)).astype("<f4").tobytes(), valid
     mm = np.rint(depth.astype(np.float64) * 1000.0)
     valid = valid & (mm >= 1) & (mm <= UINT16_MAX_MM)
     return np.where(valid, mm, 0).astype("<u2").tobytes(), valid
 
 
 def decode_depth(data: bytes, encoding: DepthEncoding, width: int, height: int) -> np.ndarray:
-    """Inverse of ``encode_depth``: wire bytes → [H, W] float32 metres, 0 = invalid."""
-    dtype = np.dtype("<f4") if encoding is DepthEncoding.FLOAT32_M else np.dtype("<u2")
+    """Inverse of ``encode_depth``: wire bytes → [H, W] float32 metres, 0 = invalid (NaN too for
+    FLOAT32_M_NAN: what RIDE's own code reads is always 0 for invalid)."""
+    floats = encoding in (DepthEncoding.FLOAT32_M, DepthEncoding.FLOAT32_M_NAN)
+    dtype = np.dtype("<f4") if floats else np.dtype("<u2")
     if len(data) != width * height * dtype.itemsize:
         raise InvalidInputError(
             f"depth is {len(data)} bytes; {width}x{height} {encoding.value} needs {width * height * dtype.itemsize}"
         )
     arr = np.frombuffer(data, dtype).reshape(height, width)
-    if encoding is DepthEncoding.FLOAT32_M:
+    if encoding is DepthEncoding.FLOAT32_M_NAN:
+        return np.nan_to_num(arr.astype(np.float32), nan=0.0)
+    if floats:
         return arr.astype(np.float32)
     return (arr.astype(np.float32) / np.float32(1000.0)).astype(np.float32)
 

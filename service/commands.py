@@ -13,7 +13,8 @@ serve = Command(
 )
 replay = Command(
     "service.main:replay_main",
-    "stream a TUM sequence to a server and score it: ride replay SEQ --server ADDR --map NAME",
+    "stream a TUM sequence to a server and score it: ride replay SEQ --server ADDR --map NAME; "
+    "or run a robot log (rosbag2, .mcap, .bag) here: ride replay LOG --map MAP.ply [--out R.mcap]",
     extra="serve",
 )
 loadtest = Command(

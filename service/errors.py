@@ -1,4 +1,5 @@
-"""Session errors and the one table mapping every RIDE error to a gRPC status and an HTTP code.
+"""Session errors and the one table mapping every RIDE error to a gRPC status and an HTTP code,
+and the shape an error takes over HTTP (RFC 9457 problem details).
 
 The names are gRPC status-code names (``grpc.StatusCode[name]``) so that this module, and an
 HTTP app using it, need no grpc import.
@@ -7,6 +8,8 @@ HTTP app using it, need no grpc import.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from http import HTTPStatus
+from typing import Any
 
 from ride.errors import ConfigError, IdentityMismatchError, InvalidInputError, ModelUnavailableError, RideError
 
@@ -90,3 +93,13 @@ def status_of(error: BaseException) -> Status:
         if cls in STATUS_TABLE:
             return STATUS_TABLE[cls]
     return INTERNAL
+
+
+PROBLEM_JSON = "application/problem+json"
+
+
+def problem_details(code: str, http: int, detail: str) -> dict[str, Any]:
+    """RFC 9457 problem details of an error: ``type`` about:blank (the HTTP status is the problem
+    type), ``title`` the status phrase, ``status``, ``detail``, and the gRPC status name ``code``
+    as an extension member."""
+    return {"type": "about:blank", "title": HTTPStatus(http).phrase, "status": http, "detail": detail, "code": code}

@@ -14,6 +14,10 @@ Streams: a reader thread decodes incoming frames into the session's queue while 
 answers them in order; when the client goes away (the RPC's termination callback fires before
 every frame was answered) its queued frames are discarded and the session is DETACHED.
 
+Every call goes through ``AccessInterceptor`` first: it runs in the trace context its client sent
+(metadata ``traceparent``), answers ``traceparent`` in the initial metadata and writes one line
+on logger ``ride.access`` when it terminates (service/tracing.py).
+
 Handler threads: an open stream holds one for its whole life, even one that never sends a
 frame, and so does a ProcessFrame call while its frame waits. At most ``settings.stream_limit``
 streams are open at once (one more is answered RESOURCE_EXHAUSTED at once), and the pool
@@ -39,6 +43,8 @@ import numpy as np
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
+from opentelemetry import context as context_api
+from opentelemetry.trace import Status, StatusCode
 
 from ride.config import ServerSettings
 from ride.errors import ConfigError, InvalidInputError, RideError
@@ -51,7 +57,9 @@ from service.auth import ApiKeyInterceptor, ApiKeys, owner_of_for, server_creden
 from service.errors import INTERNAL, NotReadyError, ResourceExhaustedError, TooManyStreamsError, status_of
 from service.metrics import default_metrics, observe_error, observe_frame
 from service.sessions import FrameStream, SessionManager
+from service.tracing import access_log, continue_trace
 from service.wire import (
+    camera_distortion,
     camera_to_K,
     frame_from_proto,
     identity_to_proto,
@@ -66,6 +74,11 @@ log = logging.getLogger(__name__)
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Ride"].full_name  # "ride.v1.Ride"
 WARMUP_SIZE = (160, 120)  # W, H of the dummy warm-up frame
 STREAM_RETRY_S = 1.0  # the retry hint of a stream refused at the cap
+PROBE_PREFIX = "/grpc.health.v1.Health/"  # access lines at DEBUG
+# codes that mark a server span as failed (OpenTelemetry semantic conventions for RPC)
+SERVER_ERROR_CODES = frozenset(
+    {"UNKNOWN", "DEADLINE_EXCEEDED", "UNIMPLEMENTED", "INTERNAL", "UNAVAILABLE", "DATA_LOSS"}
+)
 
 
 def _abort(context: grpc.ServicerContext, error: BaseException) -> None:
@@ -125,7 +138,18 @@ class RideServicer(pb_grpc.RideServicer):
         if not req.HasField("camera"):
             raise InvalidInputError("CreateSession needs camera (fx fy cx cy width height)")
         K, W, H = camera_to_K(req.camera)
-        return info_to_proto(m.create(req.map_id, K, W, H, options=options_from_proto(req.options), owner=owner))
+        model, D = camera_distortion(req.camera)
+        info = m.create(
+            req.map_id,
+            K,
+            W,
+            H,
+            options=options_from_proto(req.options),
+            owner=owner,
+            distortion_model=model,
+            distortion=D,
+        )
+        return info_to_proto(info)
 
     @_unary
     def GetSession(self, m: SessionManager, req: pb.GetSessionRequest, owner: str | None) -> pb.SessionInfo:
@@ -244,6 +268,129 @@ class RideServicer(pb_grpc.RideServicer):
             stream.close(detach=False)
             _abort(context, e)
         answered_all.set()
+
+
+# ---- every call: its trace context and its access line (service.tracing) ---------------------
+
+
+class _GrpcCall:
+    """One gRPC call in flight: its span and context; ``end`` (its termination callback) logs it."""
+
+    def __init__(self, method: str, metadata, context: grpc.ServicerContext):
+        self.method = method
+        self.t0 = time.perf_counter()
+        self.peer = context.peer()
+        self.servicer_context = context
+        self.finished = False  # the handler returned (every response sent)
+        self.raised = False  # the handler raised (an abort included)
+        self._ended = False
+        self._lock = threading.Lock()
+        carrier = {k: v for k, v in metadata or () if isinstance(v, str)}
+        service, _, name = method.lstrip("/").partition("/")
+        self.span, self.context, answer = continue_trace(
+            carrier, method.lstrip("/"), {"rpc.system": "grpc", "rpc.service": service, "rpc.method": name}
+        )
+        if answer:
+            try:
+                context.send_initial_metadata(tuple(answer.items()))
+            except grpc.RpcError:
+                pass  # the client is gone already
+        if not context.add_callback(self.end):
+            self.end()
+
+    def end(self) -> None:
+        with self._lock:
+            if self._ended:
+                return
+            self._ended = True
+        set_code = self.servicer_context.code()
+        if set_code is not None:
+            code = set_code.name
+        else:
+            code = "UNKNOWN" if self.raised else "OK" if self.finished else "CANCELLED"
+        ms = (time.perf_counter() - self.t0) * 1e3
+        if self.span.is_recording():
+            self.span.set_attribute("rpc.grpc.status_code", getattr(grpc.StatusCode, code).value[0])
+            if code in SERVER_ERROR_CODES:
+                self.span.set_status(Status(StatusCode.ERROR, code))
+        level = logging.DEBUG if self.method.startswith(PROBE_PREFIX) else logging.INFO
+        token = context_api.attach(self.context)
+        try:
+            access_log.log(
+                level,
+                "grpc",
+                extra={"method": self.method, "code": code, "duration_ms": round(ms, 3), "peer": self.peer},
+            )
+        finally:
+            context_api.detach(token)
+        self.span.end()
+
+    def responses(self, responses: Iterator) -> Iterator:
+        """Iterate the handler's responses with the call's context current while each is made."""
+        while True:
+            token = context_api.attach(self.context)
+            try:
+                item = next(responses)
+            except StopIteration:
+                self.finished = True
+                return
+            except BaseException:
+                self.raised = True
+                raise
+            finally:
+                context_api.detach(token)
+            yield item
+
+
+def _traced(behavior: Callable, method: str, metadata, *, streaming: bool) -> Callable:
+    @functools.wraps(behavior)
+    def call(request, context: grpc.ServicerContext):
+        c = _GrpcCall(method, metadata, context)
+        token = context_api.attach(c.context)
+        try:
+            out = behavior(request, context)
+        except BaseException:
+            c.raised = True
+            raise
+        finally:
+            context_api.detach(token)
+        if streaming:
+            return c.responses(iter(out))
+        c.finished = True
+        return out
+
+    return call
+
+
+_HANDLER_KINDS = {  # (request_streaming, response_streaming) → (behavior attribute, factory)
+    (False, False): ("unary_unary", grpc.unary_unary_rpc_method_handler),
+    (False, True): ("unary_stream", grpc.unary_stream_rpc_method_handler),
+    (True, False): ("stream_unary", grpc.stream_unary_rpc_method_handler),
+    (True, True): ("stream_stream", grpc.stream_stream_rpc_method_handler),
+}
+
+
+class AccessInterceptor(grpc.ServerInterceptor):
+    """Every gRPC call in its client's trace context, answered with ``traceparent`` in the initial
+    metadata and written to the access log when it terminates. First in the interceptor list, it
+    also sees the calls that a later interceptor refuses."""
+
+    def intercept_service(self, continuation, handler_call_details: grpc.HandlerCallDetails):
+        handler = continuation(handler_call_details)
+        if handler is None:
+            return None
+        attr, factory = _HANDLER_KINDS[(handler.request_streaming, handler.response_streaming)]
+        behavior = _traced(
+            getattr(handler, attr),
+            handler_call_details.method,
+            handler_call_details.invocation_metadata,
+            streaming=handler.response_streaming,
+        )
+        return factory(
+            behavior,
+            request_deserializer=handler.request_deserializer,
+            response_serializer=handler.response_serializer,
+        )
 
 
 def _parse(request_cls, data: bytes):
@@ -372,7 +519,7 @@ def serve(
     credentials = server_credentials(settings.tls_cert_file, settings.tls_key_file)
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=settings.handler_threads, thread_name_prefix="ride-grpc"),
-        interceptors=[ApiKeyInterceptor(keys)] if keys else None,
+        interceptors=[AccessInterceptor(), *([ApiKeyInterceptor(keys)] if keys else [])],
         options=[
             ("grpc.max_receive_message_length", n),
             ("grpc.max_send_message_length", n),

@@ -9,12 +9,16 @@ Routes (docs/service.md "HTTP API"; the schema is at /openapi.json): ``/v1/sessi
 ``meta`` JSON → result JSON), ``/v1/sessions/{id}/snapshot``, ``/v1/sessions/{id}/resume``,
 ``/v1/sessions:resume`` (snapshot bytes in the body), ``/v1/maps``, ``/v1/info`` (what the replica
 serves, by sha256, and its load), ``/v1/demo...`` (with a demo route), ``/healthz``, ``/readyz``,
-``/metrics`` and the dashboard at ``/``.
+``/metrics`` and the dashboard at ``/``. The schema states the limits the server enforces, links a
+returned session to the operations on it, and declares API-key security only when the server has
+keys (``service.contract``).
 
-Errors: every RIDE error answers with its ``STATUS_TABLE`` HTTP code and ``{"code", "message"}``;
-429 carries ``Retry-After`` (whole seconds) and ``retry-after-ms``; request validation problems
-are 400 (not FastAPI's 422), a body over ``settings.max_message_mb`` is 413 before it is parsed,
-a missing or wrong API key is 401 before the body is read.
+Errors: RFC 9457 problem details (``application/problem+json``: ``type``, ``title``, ``status``,
+``detail`` and the gRPC status name as ``code``) with the ``STATUS_TABLE`` HTTP code; 429 and 503
+carry ``Retry-After`` (whole seconds) and ``retry-after-ms``; request validation problems are 400
+(not FastAPI's 422), a body over ``settings.max_message_mb`` is 413 before it is parsed, a missing
+or wrong API key is 401 (``WWW-Authenticate: Bearer``) before the body is read, a method a path
+does not serve is 405 with ``Allow``.
 """
 
 from __future__ import annotations
@@ -32,26 +36,36 @@ from typing import Any
 import anyio.to_thread
 import uvicorn
 from fastapi import Depends, FastAPI, File, Form, Request, Security, UploadFile
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.security import APIKeyHeader, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match, Mount
 
 from ride.config import ServerSettings
 from ride.errors import ConfigError, InvalidInputError, RideError
+from service import contract
 from service.auth import API_KEY_HEADER, ApiKeys
-from service.codec import encode_image
+from service.codec import DepthEncoding, encode_image
 from service.demo_route import DemoRoute
-from service.errors import INTERNAL, NotReadyError, ResourceExhaustedError, SessionNotFoundError, status_of
+from service.errors import (
+    INTERNAL,
+    PROBLEM_JSON,
+    NotReadyError,
+    ResourceExhaustedError,
+    SessionNotFoundError,
+    problem_details,
+    status_of,
+)
 from service.http_models import (
     CreateSessionIn,
-    ErrorOut,
     FrameResultOut,
     InfoOut,
     MapOut,
-    OptionsIn,
     SessionOut,
+    camera_distortion,
     camera_K,
     frame_from_parts,
     map_json,
@@ -61,34 +75,29 @@ from service.http_models import (
     validation_message,
 )
 from service.metrics import CONTENT_TYPE, Metrics, default_metrics, observe_error, observe_frame, observe_rejection
-from service.sessions import SessionManager
+from service.sessions import FramePolicy, SessionManager, SessionOptions
+from service.tracing import instrument_http_app
 
 log = logging.getLogger(__name__)
 
 DASHBOARD_DIR = Path(__file__).resolve().parent / "dashboard"
 BODY_METHODS = {"POST", "PUT", "PATCH"}
 DRAIN_MAX_BYTES = 64 * 2**20  # an oversized body up to this is read and discarded before the 413
-ERRORS = {
-    400: {"model": ErrorOut},
-    401: {"model": ErrorOut},
-    404: {"model": ErrorOut},
-    409: {"model": ErrorOut},
-    413: {"model": ErrorOut},
-    429: {"model": ErrorOut},
-    503: {"model": ErrorOut},
-}
+HTTP_CODES = {400: "INVALID_ARGUMENT", 404: "NOT_FOUND", 405: "UNIMPLEMENTED", 413: "RESOURCE_EXHAUSTED"}
 
 
-def _error_response(
-    code: str, http: int, message: str, retry_after_s: float | None = None, headers: dict[str, str] | None = None
+def problem_response(
+    code: str, http: int, detail: str, retry_after_s: float | None = None, headers: dict[str, str] | None = None
 ) -> JSONResponse:
-    body: dict[str, Any] = {"code": code, "message": message}
+    """Problem details (RFC 9457) with the gRPC status name ``code``; ``retry_after_s`` adds
+    ``Retry-After`` (whole seconds, at least 1), ``retry-after-ms`` and the member ``retry_after_s``."""
+    body: dict[str, Any] = problem_details(code, http, detail)
     headers = dict(headers or {})
     if retry_after_s is not None:
         body["retry_after_s"] = retry_after_s
         headers["Retry-After"] = str(max(1, math.ceil(retry_after_s)))
         headers["retry-after-ms"] = str(math.ceil(retry_after_s * 1000))
-    return JSONResponse(body, status_code=http, headers=headers)
+    return JSONResponse(body, status_code=http, headers=headers, media_type=PROBLEM_JSON)
 
 
 def error_response(error: BaseException) -> JSONResponse:
@@ -97,13 +106,27 @@ def error_response(error: BaseException) -> JSONResponse:
     observe_error(error, transport="http")
     if st is INTERNAL or not isinstance(error, RideError):
         log.error("internal error", exc_info=error)
-        return _error_response(INTERNAL.grpc, 500, f"internal error ({type(error).__name__}); see the server log")
+        return problem_response(INTERNAL.grpc, 500, f"internal error ({type(error).__name__}); see the server log")
     retry = (
         error.retry_after_s
         if isinstance(error, ResourceExhaustedError)
         else (1.0 if isinstance(error, NotReadyError) else None)
     )
-    return _error_response(st.grpc, st.http, str(error), retry)
+    return problem_response(st.grpc, st.http, str(error), retry)
+
+
+def allowed_methods(app: FastAPI, method: str, path: str) -> list[str]:
+    """Every method some route of ``app`` serves at ``path`` (the ``Allow`` of a 405)."""
+    scope = {"type": "http", "method": method, "path": path, "root_path": ""}
+    methods: set[str] = set()
+    for route in app.router.routes:
+        if route.matches(scope)[0] is Match.NONE:
+            continue
+        if isinstance(route, Mount):  # the dashboard's static files
+            methods |= {"GET", "HEAD"} if isinstance(route.app, StaticFiles) else set()
+        else:
+            methods |= set(getattr(route, "methods", None) or ())
+    return sorted(methods)
 
 
 class _Gate:
@@ -131,7 +154,7 @@ class _Gate:
             if owner is None:
                 observe_rejection("unauthenticated", transport="http", code="UNAUTHENTICATED")
                 why = "missing" if not presented else "not a valid key"
-                resp = _error_response(
+                resp = problem_response(
                     "UNAUTHENTICATED",
                     401,
                     f"API key ({API_KEY_HEADER} header or Authorization: Bearer) is {why}",
@@ -168,7 +191,7 @@ class _Gate:
 
     async def _too_large(self, size: int, scope, receive, send, *, more: bool = True):
         observe_rejection("upload_too_large", transport="http", code="RESOURCE_EXHAUSTED")
-        resp = _error_response(
+        resp = problem_response(
             "RESOURCE_EXHAUSTED",
             413,
             f"request body is at least {size} bytes; this server accepts at most {self.limit} (RIDE_MAX_MESSAGE_MB)",
@@ -200,12 +223,18 @@ def create_app(
     metrics: Metrics | None = None,
 ) -> FastAPI:
     """The HTTP app over ``manager`` (or a getter returning None until the runtime is loaded).
-    ``runtime_ready`` says when the models are loaded and warmed (``/readyz``)."""
+    ``runtime_ready`` says when the models are loaded and warmed (``/readyz``). Its schema declares
+    API-key security, and 401, only when ``settings.api_keys`` is not empty, and the demo routes
+    only with a ``demo`` route."""
     keys = ApiKeys(settings.api_keys)  # ConfigError for a malformed key
     metrics = metrics or default_metrics()
     get_manager = manager if callable(manager) else (lambda: manager)
     ready = _ready_fn(runtime_ready)
     tracked: list[SessionManager] = []
+    auth = (401,) if keys else ()
+
+    def errors(*statuses: int) -> dict:
+        return contract.error_responses((*statuses, *auth), max_body_bytes=settings.max_message_bytes)
 
     def manager_dep() -> SessionManager:
         m = get_manager() if ready() else None
@@ -216,12 +245,19 @@ def create_app(
             metrics.track_manager(m)
         return m
 
-    def owner_dep(
-        request: Request,
-        _key: str | None = Security(APIKeyHeader(name=API_KEY_HEADER, auto_error=False)),
-        _bearer: Any = Security(HTTPBearer(auto_error=False)),
-    ) -> str | None:
-        return request.scope.get("state", {}).get("ride_owner")  # set by _Gate after checking the key
+    if keys:
+
+        def owner_dep(
+            request: Request,
+            _key: str | None = Security(APIKeyHeader(name=API_KEY_HEADER, auto_error=False)),
+            _bearer: Any = Security(HTTPBearer(auto_error=False)),
+        ) -> str | None:
+            return request.scope["state"]["ride_owner"]  # set by _Gate after checking the key
+
+    else:
+
+        def owner_dep() -> str | None:
+            return None
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -238,6 +274,12 @@ def create_app(
     )
     app.state.settings = settings
 
+    def served_maps() -> list[str] | None:
+        m = get_manager() if ready() else None
+        return None if m is None else [x.map_id for x in m.list_maps()]
+
+    contract.install(app, served_maps)
+
     @app.exception_handler(RideError)
     async def _ride_error(request: Request, e: RideError):
         return error_response(e)
@@ -249,8 +291,15 @@ def create_app(
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, e: StarletteHTTPException):
-        code = {400: "INVALID_ARGUMENT", 404: "NOT_FOUND", 405: "UNIMPLEMENTED"}.get(e.status_code, "UNKNOWN")
-        return _error_response(code, e.status_code, str(e.detail))
+        code = HTTP_CODES.get(e.status_code, "UNKNOWN")
+        if e.status_code == 405:
+            allow = allowed_methods(app, request.method, request.url.path)
+            detail = f"{request.method} is not a method of {request.url.path}; it serves {', '.join(allow)}"
+            return problem_response(code, 405, detail, headers={"Allow": ", ".join(allow)})
+        if e.status_code == 404:
+            detail = f"no route {request.method} {request.url.path} (the routes are in /openapi.json)"
+            return problem_response(code, 404, detail)
+        return problem_response(code, e.status_code, str(e.detail), headers=e.headers)
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, e: Exception):
@@ -258,76 +307,115 @@ def create_app(
 
     # ---- probes and metrics (no API key: load balancers and scrapers carry none) -------------
 
-    @app.get("/healthz", tags=["probes"], summary="the process is alive")
+    @app.get("/healthz", tags=["probes"], operation_id="healthz", summary="the process is alive")
     def healthz() -> dict:
         return {"status": "alive"}
 
     @app.get(
         "/readyz",
         tags=["probes"],
+        operation_id="readyz",
         summary="200 once the models are loaded and warmed, 503 before",
-        responses={503: {"model": ErrorOut}},
+        responses=contract.error_responses([503], max_body_bytes=settings.max_message_bytes),
     )
     def readyz():
         if not ready() or get_manager() is None:
-            return _error_response("UNAVAILABLE", 503, "the runtime is still loading", 1.0)
+            return problem_response("UNAVAILABLE", 503, "the runtime is still loading", 1.0)
         return {"status": "ready"}
 
-    @app.get("/metrics", tags=["probes"], summary="Prometheus text format", response_class=Response)
+    @app.get(
+        "/metrics",
+        tags=["probes"],
+        operation_id="metrics",
+        summary="Prometheus text format",
+        response_class=Response,
+        responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}},
+    )
     def metrics_route() -> Response:
         return Response(metrics.exposition(), media_type=CONTENT_TYPE)
 
     # ---- sessions ------------------------------------------------------------------------------
 
-    @app.get("/v1/maps", tags=["sessions"], response_model=list[MapOut], responses=ERRORS)
+    @app.get(
+        "/v1/maps", tags=["sessions"], operation_id="list_maps", response_model=list[MapOut], responses=errors(503)
+    )
     def list_maps(m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)):
         return [map_json(x) for x in m.list_maps()]
 
     @app.get(
         "/v1/info",
         tags=["sessions"],
+        operation_id="get_info",
         response_model=InfoOut,
-        responses=ERRORS,
+        responses=errors(503),
         summary="what this replica serves (calibrator, prior, matcher and map sha256) and its load",
     )
     def info(m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)):
         return {"identity": m.runtime.identity.to_dict(), "sessions_live": len(m), "max_sessions": m.max_sessions}
 
-    @app.post("/v1/sessions", tags=["sessions"], status_code=201, response_model=SessionOut, responses=ERRORS)
+    @app.post(
+        "/v1/sessions",
+        tags=["sessions"],
+        operation_id="create_session",
+        status_code=201,
+        response_model=SessionOut,
+        responses={201: {"links": contract.session_links()}, **errors(400, 404, 413, 429, 503)},
+    )
     def create_session(
         req: CreateSessionIn, m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)
     ):
-        info = m.create(req.map_id, camera_K(req), req.width, req.height, options=req.options.to_options(), owner=owner)
+        model, D = camera_distortion(req)
+        info = m.create(
+            req.map_id,
+            camera_K(req),
+            req.width,
+            req.height,
+            options=req.options.to_options(),
+            owner=owner,
+            distortion_model=model,
+            distortion=D,
+        )
         return JSONResponse(session_json(info), status_code=201)
 
     @app.post(
         "/v1/sessions:resume",
         tags=["sessions"],
+        operation_id="resume_from_bytes",
         status_code=201,
         response_model=SessionOut,
-        responses=ERRORS,
+        responses={201: {"links": contract.session_links()}, **errors(400, 404, 409, 413, 429, 503)},
+        openapi_extra={"requestBody": contract.SNAPSHOT_BODY},
         summary="a NEW session continuing a snapshot (the snapshot's bytes as the request body)",
     )
     async def resume_from_bytes(
         request: Request,
-        frame_policy: str = "PROCESS_ALL",
-        depth_encoding: str = "UINT16_MM",
+        frame_policy: FramePolicy = FramePolicy.PROCESS_ALL,
+        depth_encoding: DepthEncoding = DepthEncoding.UINT16_MM,
         m: SessionManager = Depends(manager_dep),
         owner: str | None = Depends(owner_dep),
     ):
         data = await request.body()
-        try:
-            options = OptionsIn(frame_policy=frame_policy, depth_encoding=depth_encoding).to_options()
-        except ValueError as e:
-            raise InvalidInputError(f"resume options: {e}") from None
+        options = SessionOptions(frame_policy, depth_encoding)
         info = await anyio.to_thread.run_sync(lambda: m.resume_from_bytes(data, options=options, owner=owner))
         return JSONResponse(session_json(info), status_code=201)
 
-    @app.get("/v1/sessions/{session_id}", tags=["sessions"], response_model=SessionOut, responses=ERRORS)
+    @app.get(
+        "/v1/sessions/{session_id}",
+        tags=["sessions"],
+        operation_id="get_session",
+        response_model=SessionOut,
+        responses=errors(404, 409, 503),
+    )
     def get_session(session_id: str, m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)):
         return session_json(m.get(session_id, owner=owner))
 
-    @app.delete("/v1/sessions/{session_id}", tags=["sessions"], response_model=SessionOut, responses=ERRORS)
+    @app.delete(
+        "/v1/sessions/{session_id}",
+        tags=["sessions"],
+        operation_id="close_session",
+        response_model=SessionOut,
+        responses=errors(404, 409, 503),
+    )
     def close_session(
         session_id: str, m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)
     ):
@@ -336,8 +424,16 @@ def create_app(
     @app.post(
         "/v1/sessions/{session_id}/snapshot",
         tags=["sessions"],
+        operation_id="snapshot_session",
         response_class=Response,
-        responses=ERRORS,
+        responses={
+            200: {
+                "content": {"application/octet-stream": {}},  # OpenAPI 3.1: binary content has no schema
+                "headers": contract.SNAPSHOT_HEADERS,
+                "links": contract.SNAPSHOT_LINKS,
+            },
+            **errors(404, 409, 413, 503),
+        },
         summary="the state after the last processed frame (application/octet-stream)",
     )
     def snapshot(session_id: str, m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)):
@@ -352,25 +448,28 @@ def create_app(
             },
         )
 
-    @app.post("/v1/sessions/{session_id}/resume", tags=["sessions"], response_model=SessionOut, responses=ERRORS)
+    @app.post(
+        "/v1/sessions/{session_id}/resume",
+        tags=["sessions"],
+        operation_id="resume_session",
+        response_model=SessionOut,
+        responses=errors(404, 409, 413, 503),
+    )
     def resume(session_id: str, m: SessionManager = Depends(manager_dep), owner: str | None = Depends(owner_dep)):
         return session_json(m.resume(session_id, owner=owner))
 
     @app.post(
         "/v1/sessions/{session_id}/frames",
         tags=["frames"],
+        operation_id="process_frame",
         response_model=FrameResultOut,
-        responses=ERRORS,
+        responses=errors(400, 404, 409, 413, 429, 503),
         summary="process one frame in the session's order",
     )
     def process_frame(
         session_id: str,
-        image: UploadFile = File(description="JPEG or PNG, 8-bit, the session's width×height"),
-        meta: str = Form(
-            description='JSON: {"T_cw_coarse": [16 numbers, row-major, world → camera], '
-            '"timestamp_ns": int, "depth_format": "png16"|"float32", '
-            '"mask_format": "packbits"|"png8"}'
-        ),
+        image: UploadFile = File(),
+        meta: str = Form(description="FrameMeta as JSON"),
         m: SessionManager = Depends(manager_dep),
         owner: str | None = Depends(owner_dep),
     ):
@@ -386,30 +485,34 @@ def create_app(
         )
         return JSONResponse(result_json(outcome, fm.depth_format, fm.mask_format))
 
-    # ---- the dashboard's bundled route ---------------------------------------------------------
+    # ---- the dashboard's bundled route (in the schema only when there is one) ------------------
 
     def demo_dep() -> DemoRoute:
         if demo is None:
             raise SessionNotFoundError("this server has no demo route (start it with RIDE_DEMO=1 / --demo)")
         return demo
 
-    def demo_index(i: int, d: DemoRoute) -> int:
-        if not 0 <= i < len(d):
-            raise SessionNotFoundError(f"demo frame {i} does not exist (0..{len(d) - 1})")
+    last = len(demo) - 1 if demo is not None else 0
+
+    def demo_index(i: int = PathParam(ge=0, le=last, description=f"frame index, 0..{last}")) -> int:
         return i
 
-    @app.get("/v1/demo", tags=["demo"], responses=ERRORS)
+    on_demo = dict(tags=["demo"], include_in_schema=demo is not None)
+
+    @app.get("/v1/demo", operation_id="demo_info", responses=errors(404), **on_demo)
     def demo_info(d: DemoRoute = Depends(demo_dep), owner: str | None = Depends(owner_dep)):
         return {"map_id": d.map_id, "n_frames": len(d), "camera": d.camera()}
 
     @app.get(
         "/v1/demo/frames/{i}",
-        tags=["demo"],
-        responses=ERRORS,
+        operation_id="demo_frame",
+        responses=errors(400, 404),
         summary="frame i of the demo route: its coarse pose, timestamp and where its image is",
+        **on_demo,
     )
-    def demo_frame(i: int, d: DemoRoute = Depends(demo_dep), owner: str | None = Depends(owner_dep)):
-        demo_index(i, d)
+    def demo_frame(
+        i: int = Depends(demo_index), d: DemoRoute = Depends(demo_dep), owner: str | None = Depends(owner_dep)
+    ):
         return {
             "index": i,
             "timestamp_ns": d.timestamp_ns(i),
@@ -418,9 +521,20 @@ def create_app(
             "image_url": f"/v1/demo/frames/{i}/image.png",
         }
 
-    @app.get("/v1/demo/frames/{i}/image.png", tags=["demo"], response_class=Response, responses=ERRORS)
-    def demo_image(i: int, d: DemoRoute = Depends(demo_dep), owner: str | None = Depends(owner_dep)):
-        return Response(encode_image(d.image(demo_index(i, d)), "png"), media_type="image/png")
+    @app.get(
+        "/v1/demo/frames/{i}/image.png",
+        operation_id="demo_image",
+        response_class=Response,
+        responses={
+            200: {"content": {"image/png": {}}},
+            **errors(400, 404),
+        },
+        **on_demo,
+    )
+    def demo_image(
+        i: int = Depends(demo_index), d: DemoRoute = Depends(demo_dep), owner: str | None = Depends(owner_dep)
+    ):
+        return Response(encode_image(d.image(i), "png"), media_type="image/png")
 
     # ---- the dashboard -------------------------------------------------------------------------
 
@@ -431,6 +545,7 @@ def create_app(
     app.mount("/dashboard", StaticFiles(directory=DASHBOARD_DIR), name="dashboard")
 
     app.add_middleware(_Gate, keys=keys, limit_bytes=settings.max_message_bytes)
+    instrument_http_app(app)  # trace context + ride.access lines; outermost, so 401/413 are logged too
     return app
 
 

@@ -18,21 +18,47 @@ from __future__ import annotations
 import base64
 import json
 import math
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, ValidationError, create_model
 
 from ride.errors import InvalidInputError
 from ride.geometry import make_K
+from ride.reloc.matching.base import MIN_IMAGE_SIDE_PX as MIN_MATCH_SIDE_PX
+from ride.robot.camera import DISTORTION_MODELS, MAX_DISTORTION_COEF
+from ride.robot.conventions import camera_pose
 from ride.runtime.pipeline import QueryFrame
+from ride.validation import MAX_IMAGE_SIDE_PX, TIMESTAMP_NS_MAX, TIMESTAMP_NS_MIN
 from service.codec import DepthEncoding, decode_image, encode_depth, pack_mask, pose_from_values, unpack_mask
 from service.sessions import FrameOutcome, FramePolicy, MapInfo, SessionInfo, SessionOptions
 
-DepthFormat = Literal["png16", "float32"]
+DepthFormat = Literal["png16", "float32", "float32_nan"]
 MaskFormat = Literal["packbits", "png8"]
-DEFAULT_DEPTH_FORMAT = {DepthEncoding.UINT16_MM: "png16", DepthEncoding.FLOAT32_M: "float32"}
+DEFAULT_DEPTH_FORMAT = {
+    DepthEncoding.UINT16_MM: "png16",
+    DepthEncoding.FLOAT32_M: "float32",
+    DepthEncoding.FLOAT32_M_NAN: "float32_nan",
+}
+
+
+def _json_integer(value: Any) -> Any:
+    """JSON Schema's integer: 3 and 3.0 alike (a float with no fractional part), never a string or bool."""
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+# The limits of ride.validation as schema constraints: pydantic checks them and the OpenAPI schema
+# states them. Numbers are strict (a JSON string or boolean is not a number) and finite. A session's
+# frames are matched against renders of its map, so a side is at least the matcher's minimum.
+FrameSidePx = Annotated[StrictInt, Field(ge=MIN_MATCH_SIDE_PX, le=MAX_IMAGE_SIDE_PX), BeforeValidator(_json_integer)]
+FocalPx = Annotated[float, Field(strict=True, gt=0, allow_inf_nan=False)]
+# the principal point lies within the image: -0.5 ≤ cx ≤ width − 0.5 (checked against the size by the runtime)
+PrincipalPx = Annotated[float, Field(strict=True, ge=-0.5, le=MAX_IMAGE_SIDE_PX - 0.5, allow_inf_nan=False)]
+TimestampNs = Annotated[StrictInt, Field(ge=TIMESTAMP_NS_MIN, le=TIMESTAMP_NS_MAX), BeforeValidator(_json_integer)]
+PoseValues = Annotated[
+    list[Annotated[float, Field(strict=True, allow_inf_nan=False)]], Field(min_length=16, max_length=16)
+]
 
 
 class _Strict(BaseModel):
@@ -50,17 +76,59 @@ class OptionsIn(_Strict):
         return SessionOptions(self.frame_policy, self.depth_encoding)
 
 
+Coefficient = Annotated[float, Field(strict=True, ge=-MAX_DISTORTION_COEF, le=MAX_DISTORTION_COEF, allow_inf_nan=False)]
+
+
+def _lens(model: str, n: int, doc: str) -> type[BaseModel]:
+    """The distortion of one ROS CameraInfo model: its name and exactly its coefficients."""
+    return create_model(
+        f"Lens_{model}",
+        __base__=_Strict,
+        __doc__=doc,
+        model=(Literal[model], Field(description="CameraInfo.distortion_model")),  # type: ignore[valid-type]
+        coefficients=(list[Coefficient], Field(min_length=n, max_length=n, description=f"{n} numbers, CameraInfo.d")),
+    )
+
+
+# one variant per model, its coefficient count from ride.robot.camera.DISTORTION_MODELS (the
+# rational model as ROS cameras publish it: 8 coefficients)
+LensIn = Annotated[
+    _lens("plumb_bob", DISTORTION_MODELS["plumb_bob"][0], "k1 k2 p1 p2 k3")
+    | _lens("rational_polynomial", 8, "k1 k2 p1 p2 k3 k4 k5 k6")
+    | _lens("equidistant", DISTORTION_MODELS["equidistant"][0], "k1 k2 k3 k4 (fisheye)"),
+    Field(discriminator="model"),
+]
+
+
 class CreateSessionIn(_Strict):
     """A new route on ``map_id`` for width×height frames with pinhole intrinsics in pixels."""
 
-    map_id: str
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: StrictInt
-    height: StrictInt
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {"map_id": "room", "fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5, "width": 640, "height": 480}
+            ]
+        }
+    )
+
+    map_id: str = Field(description="one of GET /v1/maps")
+    fx: FocalPx
+    fy: FocalPx
+    cx: PrincipalPx = Field(description="px, within the image: -0.5 ≤ cx ≤ width − 0.5")
+    cy: PrincipalPx = Field(description="px, within the image: -0.5 ≤ cy ≤ height − 0.5")
+    width: FrameSidePx
+    height: FrameSidePx
+    distortion: LensIn | None = Field(
+        None,
+        description="lens distortion as ROS CameraInfo states it; frames are then undistorted to fx fy cx cy "
+        "and every result is in that rectified camera (rectified: true)",
+    )
     options: OptionsIn = Field(default_factory=OptionsIn)
+
+
+class LensOut(BaseModel):
+    model: str
+    coefficients: list[float]
 
 
 class CameraOut(BaseModel):
@@ -70,6 +138,12 @@ class CameraOut(BaseModel):
     cy: float
     width: int
     height: int
+    distortion: LensOut | None = Field(description="null: a pinhole camera")
+
+
+class CameraPoseOut(BaseModel):
+    position: list[float] = Field(description="x y z, metres: the camera in the map frame")
+    orientation_xyzw: list[float] = Field(description="unit quaternion x y z w (w ≥ 0), ROS geometry_msgs/Pose")
 
 
 class OptionsOut(BaseModel):
@@ -140,10 +214,19 @@ class InfoOut(BaseModel):
 
 
 class FrameMeta(_Strict):
-    """The ``meta`` part of ``POST /v1/sessions/{id}/frames`` (a JSON string)."""
+    """The ``meta`` part of ``POST /v1/sessions/{id}/frames``: a JSON object."""
 
-    T_cw_coarse: list[float] = Field(description="16 numbers, row-major 4×4, world → camera, metres")
-    timestamp_ns: StrictInt = Field(description="strictly increasing within the session")
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [{"T_cw_coarse": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1], "timestamp_ns": 1}]
+        }
+    )
+
+    T_cw_coarse: PoseValues = Field(
+        description="16 numbers, row-major 4×4, world → camera, metres: a rotation (orthonormal, det +1), "
+        "a translation and the last row 0 0 0 1"
+    )
+    timestamp_ns: TimestampNs = Field(description="int64, strictly increasing within the session")
     depth_format: DepthFormat | None = Field(
         None,
         description="png16 | float32; default from the session's "
@@ -155,7 +238,7 @@ class FrameMeta(_Strict):
 class QualityOut(BaseModel):
     n_matches: int
     n_inliers: int
-    inlier_ratio: float
+    inlier_ratio: float | None
     reproj_err_px_mean: float | None
     covariance: list[float | None] = Field(
         description="6×6 row-major, REP-103 order x y z rx ry rz (m, rad) of the camera pose in the world"
@@ -184,7 +267,7 @@ class FrameResultOut(BaseModel):
     message: str
     quality: QualityOut | None
     anchors: AnchorsOut
-    alpha_global: float
+    alpha_global: float | None = Field(description="null when not finite (JSON has no NaN/inf)")
     alpha_obs: float | None
     scale_initialised: bool = Field(description="depth is all 0 until the first scale observation")
     flow_used: bool
@@ -196,16 +279,28 @@ class FrameResultOut(BaseModel):
     relocalized: bool = Field(description="this frame ran render + match + PnP against the map")
     pose_source: str = Field(description="where T_cw came from: reloc | track | given | coarse")
     cpu_ms: dict[str, float] = Field(description="thread CPU time per stage, ms (the keys of timings_ms but queue)")
+    camera_pose: CameraPoseOut = Field(description="the camera in the map frame, ROS style (REP 103): T_cw inverted")
+    rectified: bool = Field(
+        description="the frame was undistorted: pose, anchors and depth are in the rectified camera"
+    )
     width: int
     height: int
-    depth: EncodedOut = Field(description="png16 (uint16 mm PNG) or float32 (raw little-endian metres), 0 = invalid")
+    depth: EncodedOut = Field(
+        description="png16 (uint16 mm PNG) or float32 (raw little-endian metres), 0 = invalid; float32_nan: "
+        "the same with NaN = invalid (ROS REP 118)"
+    )
     valid_mask: EncodedOut = Field(description="packbits (numpy.packbits, MSB first) or png8 (255 = valid)")
 
 
-class ErrorOut(BaseModel):
+class ProblemOut(BaseModel):
+    """An error as RFC 9457 problem details (``application/problem+json``)."""
+
+    type: Literal["about:blank"] = Field(description="the HTTP status is the problem type; code refines it")
+    title: str = Field(description="the HTTP status phrase")
+    status: int = Field(description="the HTTP status code")
+    detail: str = Field(description="what is wrong, naming the field and the limit")
     code: str = Field(description="gRPC status name of the error (service/errors.py STATUS_TABLE)")
-    message: str
-    retry_after_s: float | None = None
+    retry_after_s: float | None = Field(None, description="429 and 503: seconds until a retry may succeed")
 
 
 # ---- conversions -----------------------------------------------------------------------------
@@ -235,6 +330,7 @@ def session_json(i: SessionInfo) -> dict[str, Any]:
             "cy": float(K[1, 2]),
             "width": i.width,
             "height": i.height,
+            "distortion": {"model": i.distortion_model, "coefficients": list(i.distortion)} if i.distortion else None,
         },
         "options": {"frame_policy": i.options.frame_policy.value, "depth_encoding": i.options.depth_encoding.value},
         "status": i.status.value,
@@ -261,6 +357,12 @@ def map_json(m: MapInfo) -> dict[str, Any]:
 def camera_K(req: CreateSessionIn) -> np.ndarray:
     """[3, 3] px (validated against the size by the runtime)."""
     return make_K(req.fx, req.fy, req.cx, req.cy)
+
+
+def camera_distortion(req: CreateSessionIn) -> tuple[str, np.ndarray | None]:
+    """(distortion_model, coefficients) of a request, ("", None) for a pinhole camera."""
+    lens = req.distortion
+    return ("", None) if lens is None else (lens.model, np.asarray(lens.coefficients, np.float64))
 
 
 def parse_meta(text: str | bytes) -> FrameMeta:
@@ -296,8 +398,9 @@ def result_json(
     r = o.result
     H, W = r.depth.shape
     fmt = depth_format or DEFAULT_DEPTH_FORMAT[o.options.depth_encoding]
-    if fmt == "float32":
-        depth_bytes, valid = encode_depth(r.depth, r.valid, DepthEncoding.FLOAT32_M)
+    if fmt in ("float32", "float32_nan"):
+        enc = DepthEncoding.FLOAT32_M if fmt == "float32" else DepthEncoding.FLOAT32_M_NAN
+        depth_bytes, valid = encode_depth(r.depth, r.valid, enc)
     else:
         mm_bytes, valid = encode_depth(r.depth, r.valid, DepthEncoding.UINT16_MM)
         ok, buf = cv2.imencode(".png", np.frombuffer(mm_bytes, "<u2").reshape(H, W))
@@ -338,6 +441,8 @@ def result_json(
         "relocalized": bool(r.relocalized),
         "pose_source": r.pose_source,
         "cpu_ms": {k: float(v) for k, v in r.cpu_ms.items()},
+        "camera_pose": dict(zip(("position", "orientation_xyzw"), camera_pose(r.T_cw))),
+        "rectified": bool(r.rectified),
         "width": W,
         "height": H,
         "depth": {"format": fmt, "data": _b64(depth_bytes)},
@@ -349,8 +454,8 @@ def decode_result_depth(js: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """A frame result's JSON → (depth [H, W] float32 m, valid [H, W] bool), for clients and tests."""
     W, H = js["width"], js["height"]
     data = base64.b64decode(js["depth"]["data"])
-    if js["depth"]["format"] == "float32":
-        depth = np.frombuffer(data, "<f4").reshape(H, W).astype(np.float32)
+    if js["depth"]["format"] in ("float32", "float32_nan"):
+        depth = np.nan_to_num(np.frombuffer(data, "<f4").reshape(H, W).astype(np.float32), nan=0.0)
     else:
         mm = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         depth = (mm.astype(np.float32) / np.float32(1000.0)).astype(np.float32)

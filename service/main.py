@@ -27,7 +27,9 @@ from ride.runtime.pipeline import QueryFrame, Runtime
 from service.client import RideClient
 from service.codec import DepthEncoding
 from service.grpc_server import serve
+from service.logs import TEXT_FORMAT, configure_logging
 from service.sessions import FramePolicy, SessionOptions
+from service.tracing import configure_tracing
 
 log = logging.getLogger("ride.serve")
 
@@ -43,6 +45,15 @@ def _serve_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _say(cfg: RideConfig | None, message: str, *, level: int = logging.INFO, **fields) -> None:
+    """A message of ``ride serve`` itself (start-up, an error): printed as ``ride serve: …`` with
+    text logs (errors on stderr), a record of logger ``ride.serve`` with ``fields`` with JSON logs."""
+    if cfg is not None and cfg.server.log_format == "json":
+        log.log(level, message, extra=fields)
+    else:
+        print(f"ride serve: {message}", file=sys.stderr if level >= logging.ERROR else sys.stdout, flush=True)
+
+
 def _demo_route(cfg: RideConfig):
     """With server.demo: the synthetic demo world (service.demo_route), served as one more map."""
     if not cfg.server.demo:
@@ -55,19 +66,19 @@ def _demo_route(cfg: RideConfig):
 
     tmp = tempfile.mkdtemp(prefix="ride-demo-")
     atexit.register(shutil.rmtree, tmp, True)
-    print("ride serve: generating the demo world ...", flush=True)
+    _say(cfg, "generating the demo world ...")
     return make_demo_route(tmp)
 
 
 def serve_main(argv: list[str]) -> int:
     """``ride serve``: load the maps and the runtime, serve until SIGINT/SIGTERM."""
     a = _serve_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
-    )
+    logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format=TEXT_FORMAT)
+    cfg = tracer_provider = None
     try:
         cfg = config_from_args(a)
-        logging.getLogger().setLevel(logging.DEBUG if a.verbose else cfg.server.log_level)
+        configure_logging(logging.DEBUG if a.verbose else cfg.server.log_level, cfg.server.log_format)
+        tracer_provider = configure_tracing(cfg.server)
         if cfg.pipeline.prior.startswith("simulated"):
             raise ConfigError(
                 "pipeline.prior simulated needs each frame's ground-truth depth, which served frames "
@@ -95,18 +106,22 @@ def serve_main(argv: list[str]) -> int:
         if http is not None:
             http.attach(server.manager)  # one runtime, one SessionManager, both transports
     except RideError as e:
-        print(f"ride serve: error: {e}", file=sys.stderr)
+        _say(cfg, f"error: {e}", level=logging.ERROR)
         return 2
     access = ", second-pass reloc" if cfg.pipeline.localizer.second_pass else ""
     access += ", TLS" if cfg.server.tls else ""
     access += f", {len(cfg.server.api_keys)} API keys" if cfg.server.api_keys else ""
-    print(
-        f"ride serve: {sorted(maps)} on {cfg.server.host}:{server.port} (gRPC, health SERVING{access}); "
-        f"prior {cfg.pipeline.prior}",
-        flush=True,
+    _say(
+        cfg,
+        f"{sorted(maps)} on {cfg.server.host}:{server.port} (gRPC, health SERVING{access}); prior {cfg.pipeline.prior}",
+        maps=sorted(maps),
+        grpc_port=server.port,
+        prior=cfg.pipeline.prior,
     )
     if http is not None:
-        print(f"ride serve: HTTP on {http.server.url} (dashboard at /, API at /v1, /readyz, /metrics)", flush=True)
+        _say(
+            cfg, f"HTTP on {http.server.url} (dashboard at /, API at /v1, /readyz, /metrics)", http_url=http.server.url
+        )
     # SIGINT and SIGTERM both stop the server cleanly, also when the parent started it with
     # SIGINT ignored (a background job of a non-interactive shell inherits SIG_IGN, and Python
     # then installs no KeyboardInterrupt handler of its own)
@@ -120,6 +135,8 @@ def serve_main(argv: list[str]) -> int:
         if http is not None:
             http.stop()
         server.stop(grace_s=5.0)
+        if tracer_provider is not None:
+            tracer_provider.shutdown()  # exports the spans still batched
     return 0
 
 
@@ -222,7 +239,23 @@ def format_replay(res: dict) -> str:
 
 
 def replay_main(argv: list[str]) -> int:
-    """``ride replay``: print the accuracy table, write the JSON record where asked."""
+    """``ride replay``: print the accuracy table, write the JSON record where asked. A robot log
+    (rosbag2 folder, .mcap, ROS 1 .bag) runs through the runtime in this process instead
+    (``ride.robot.replay``: ROS results, TUM trajectory, Rerun; docs/robot.md)."""
+    from ride.robot.detect import is_robot_log
+
+    log = next((x for x in argv if not x.startswith("-") and is_robot_log(x)), None)
+    if log is not None:
+        if any(x == "--server" or x.startswith("--server=") for x in argv):
+            print(
+                f"ride replay: error: {log} is a robot log; it replays through the runtime here "
+                "(ride replay LOG --map MAP.ply), not through a server",
+                file=sys.stderr,
+            )
+            return 2
+        from ride.robot.replay import replay_main as replay_log_main
+
+        return replay_log_main(argv)
     a = _replay_parser().parse_args(argv)
     try:
         if a.every < 1:

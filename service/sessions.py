@@ -7,8 +7,9 @@ head and one of ``step_workers`` compute slots is free, so one session never run
 once and at most ``step_workers`` steps run at once across sessions (slots are granted in the
 order they were asked for: no session starves). Each outcome says how long its frame waited
 (``queue_ms``: submit → start of its step, session queue and compute slot together) and how long
-the step took (``compute_ms``). Limits raise ``service.errors`` exceptions; ``STATUS_TABLE``
-maps them to status codes.
+the step took (``compute_ms``); it gets a span ``ride.frame`` in the context of the call that
+brought it (``service.tracing.trace_frame``) and a DEBUG line with its timings. Limits raise
+``service.errors`` exceptions; ``STATUS_TABLE`` maps them to status codes.
 
 Lifecycle: ``create`` / ``resume_from_bytes`` → ACTIVE; a stream whose client goes away leaves
 the session DETACHED (its queued frames discarded) until ``resume`` by id; ``close`` ends it
@@ -48,6 +49,7 @@ from service.errors import (
     SessionNotFoundError,
     TooManySessionsError,
 )
+from service.tracing import trace_frame
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +92,8 @@ class SessionInfo:
     idle_s: float
     idle_timeout_s: float
     state_bytes: int
+    distortion_model: str = ""  # the frames' lens distortion (ROS CameraInfo names); "" = none
+    distortion: tuple[float, ...] = ()  # its coefficients; the results are in the rectified camera
 
 
 @dataclass(frozen=True, slots=True)
@@ -286,10 +290,15 @@ class SessionManager:
         *,
         options: SessionOptions = SessionOptions(),
         owner: str | None = None,
+        distortion_model: str = "",
+        distortion: np.ndarray | None = None,
     ) -> SessionInfo:
-        """A new route on ``map_id`` for width×height frames with intrinsics ``K`` [3, 3] px."""
+        """A new route on ``map_id`` for width×height frames with intrinsics ``K`` [3, 3] px and,
+        optionally, lens distortion (``Runtime.new_session``: frames undistorted, results in the
+        rectified camera)."""
         self._check_map(map_id)
-        state = self.runtime.new_session(map_id, K, width, height, reloc_phase=next(self._phases))
+        lens = {"distortion_model": distortion_model, "distortion": distortion} if distortion is not None else {}
+        state = self.runtime.new_session(map_id, K, width, height, reloc_phase=next(self._phases), **lens)
         return self._add(state, options, owner)
 
     def resume_from_bytes(
@@ -369,6 +378,14 @@ class SessionManager:
     def __len__(self) -> int:
         with self._lock:
             return len(self._sessions)
+
+    def live_by_map(self) -> dict[str, int]:
+        """Live sessions per served map, 0 for a map without any (``ride_sessions_live{map}``)."""
+        with self._lock:
+            counts = dict.fromkeys(sorted(self.runtime.maps), 0)
+            for s in self._sessions.values():
+                counts[s.state.map_id] = counts.get(s.state.map_id, 0) + 1
+        return counts
 
     # ---- internals ----------------------------------------------------------------------------
 
@@ -514,7 +531,7 @@ class SessionManager:
                     self._release(s)
                     raise SessionClosedError(f"session {s.session_id} was closed")
                 state, reported = s.state, s.dropped_pending
-            t0 = time.perf_counter()
+            t0, start_ns = time.perf_counter(), time.time_ns()
             try:
                 result, new_state = self.runtime.step(t.frame, state)
             except BaseException:
@@ -531,7 +548,20 @@ class SessionManager:
                 s.state = new_state
                 s.dropped_pending -= reported
             self._release(s)
-        return FrameOutcome(result, reported, s.options, queue_ms=(t0 - t.submitted) * 1e3, compute_ms=dt * 1e3)
+        outcome = FrameOutcome(result, reported, s.options, queue_ms=(t0 - t.submitted) * 1e3, compute_ms=dt * 1e3)
+        trace_frame(outcome, session_id=s.session_id, map_id=state.map_id, start_ns=start_ns)
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug(
+                "frame",
+                extra={
+                    "session_id": s.session_id,
+                    "frame_index": result.index,
+                    "status": result.status.value,
+                    "pose_source": result.pose_source,
+                    "timings_ms": {k: round(v, 2) for k, v in outcome.timings_ms.items()},
+                },
+            )
+        return outcome
 
     def _release(self, s: _Session) -> None:
         """End a step: the next ticket may start. Caller holds ``s.cond``."""
@@ -557,6 +587,8 @@ class SessionManager:
                 max(self.clock() - s.last_used, 0.0),
                 self.idle_timeout_s,
                 st.nbytes,
+                st.distortion_model,
+                () if st.distortion is None else tuple(map(float, st.distortion)),
             )
 
 

@@ -11,12 +11,12 @@ from ride.errors import InvalidInputError
 from ride.geometry import make_K
 from ride.reloc import RelocStatus
 from ride.reloc.pnp import PoseQuality
+from ride.robot.conventions import camera_pose
 from ride.runtime.identity import CalibratorIdentity, MapIdentity, MatcherIdentity, PriorIdentity, ServedIdentity
 from ride.runtime.pipeline import QueryFrame
 from service._gen import ride_pb2 as pb
 from service.codec import (
     DepthEncoding,
-    check_frame_size,
     decode_depth,
     decode_image,
     encode_depth,
@@ -48,14 +48,30 @@ def options_to_proto(o: SessionOptions) -> pb.SessionOptions:
 
 
 def camera_to_K(cam: pb.CameraIntrinsics) -> tuple[np.ndarray, int, int]:
-    """(K [3, 3] px, width, height) of a request's camera (K checked by the runtime)."""
-    check_frame_size(int(cam.width), int(cam.height), name="camera")
+    """(K [3, 3] px, width, height) of a request's camera (size and K checked by the runtime's
+    ``new_session``, the same checks as over HTTP)."""
     return make_K(cam.fx, cam.fy, cam.cx, cam.cy), int(cam.width), int(cam.height)
 
 
-def camera_from_K(K: np.ndarray, width: int, height: int) -> pb.CameraIntrinsics:
+def camera_distortion(cam: pb.CameraIntrinsics) -> tuple[str, np.ndarray | None]:
+    """(distortion_model, coefficients or None) of a request's camera, checked by the runtime's
+    ``new_session`` (ride.robot.camera: the model's name and its number of coefficients)."""
+    D = np.asarray(cam.distortion, np.float64) if len(cam.distortion) else None
+    return cam.distortion_model, D
+
+
+def camera_from_K(
+    K: np.ndarray, width: int, height: int, distortion_model: str = "", distortion: tuple[float, ...] = ()
+) -> pb.CameraIntrinsics:
     return pb.CameraIntrinsics(
-        fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]), width=width, height=height
+        fx=float(K[0, 0]),
+        fy=float(K[1, 1]),
+        cx=float(K[0, 2]),
+        cy=float(K[1, 2]),
+        width=width,
+        height=height,
+        distortion_model=distortion_model,
+        distortion=list(distortion),
     )
 
 
@@ -63,7 +79,7 @@ def info_to_proto(i: SessionInfo) -> pb.SessionInfo:
     return pb.SessionInfo(
         session_id=i.session_id,
         map_id=i.map_id,
-        camera=camera_from_K(i.K, i.width, i.height),
+        camera=camera_from_K(i.K, i.width, i.height, i.distortion_model, i.distortion),
         options=options_to_proto(i.options),
         status=pb.SessionStatus.Value(i.status.value),
         frames_processed=i.frames_processed,
@@ -78,6 +94,7 @@ def info_to_proto(i: SessionInfo) -> pb.SessionInfo:
 
 def info_from_proto(m: pb.SessionInfo) -> SessionInfo:
     K, w, h = camera_to_K(m.camera)
+    model, D = camera_distortion(m.camera)
     return SessionInfo(
         m.session_id,
         m.map_id,
@@ -93,6 +110,8 @@ def info_from_proto(m: pb.SessionInfo) -> SessionInfo:
         m.idle_s,
         m.idle_timeout_s,
         m.state_bytes,
+        model if D is not None else "",
+        () if D is None else tuple(map(float, D)),
     )
 
 
@@ -183,7 +202,10 @@ def outcome_to_proto(o: FrameOutcome) -> pb.FrameResult:
         relocalized=bool(r.relocalized),
         pose_source=r.pose_source,
         cpu_ms=r.cpu_ms,
+        rectified=r.rectified,
     )
+    position, orientation = camera_pose(r.T_cw)
+    msg.camera_pose.CopyFrom(pb.CameraPose(position=position, orientation_xyzw=orientation))
     if r.alpha_obs is not None:
         msg.alpha_obs = r.alpha_obs
     if r.quality is not None:
@@ -225,6 +247,11 @@ class RemoteResult:
     relocalized: bool | None = None  # None: the server did not say (it predates the field)
     pose_source: str | None = None  # reloc | track | given | coarse; None from older servers
     cpu_ms: dict[str, float] = field(default_factory=dict)  # thread CPU per stage, empty from older servers
+    # the camera in the map frame, ROS style: position [3] m and quaternion x y z w [4]; None from
+    # older servers
+    camera_position: np.ndarray | None = None
+    camera_orientation_xyzw: np.ndarray | None = None
+    rectified: bool = False  # the frame was undistorted (a session with lens distortion)
 
 
 def result_from_proto(m: pb.FrameResult) -> RemoteResult:
@@ -259,4 +286,9 @@ def result_from_proto(m: pb.FrameResult) -> RemoteResult:
         relocalized=m.relocalized if m.HasField("relocalized") else None,
         pose_source=m.pose_source or None,
         cpu_ms=dict(m.cpu_ms),
+        camera_position=np.asarray(m.camera_pose.position, np.float64) if m.HasField("camera_pose") else None,
+        camera_orientation_xyzw=np.asarray(m.camera_pose.orientation_xyzw, np.float64)
+        if m.HasField("camera_pose")
+        else None,
+        rectified=m.rectified,
     )

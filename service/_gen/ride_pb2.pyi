@@ -18,6 +18,7 @@ class DepthEncoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     DEPTH_ENCODING_UNSPECIFIED: _ClassVar[DepthEncoding]
     FLOAT32_M: _ClassVar[DepthEncoding]
     UINT16_MM: _ClassVar[DepthEncoding]
+    FLOAT32_M_NAN: _ClassVar[DepthEncoding]
 
 class FrameStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -41,6 +42,7 @@ DROP_STALE: FramePolicy
 DEPTH_ENCODING_UNSPECIFIED: DepthEncoding
 FLOAT32_M: DepthEncoding
 UINT16_MM: DepthEncoding
+FLOAT32_M_NAN: DepthEncoding
 FRAME_STATUS_UNSPECIFIED: FrameStatus
 OK: FrameStatus
 TOO_FEW_MATCHES: FrameStatus
@@ -54,20 +56,24 @@ DETACHED: SessionStatus
 CLOSED: SessionStatus
 
 class CameraIntrinsics(_message.Message):
-    __slots__ = ("fx", "fy", "cx", "cy", "width", "height")
+    __slots__ = ("fx", "fy", "cx", "cy", "width", "height", "distortion_model", "distortion")
     FX_FIELD_NUMBER: _ClassVar[int]
     FY_FIELD_NUMBER: _ClassVar[int]
     CX_FIELD_NUMBER: _ClassVar[int]
     CY_FIELD_NUMBER: _ClassVar[int]
     WIDTH_FIELD_NUMBER: _ClassVar[int]
     HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    DISTORTION_MODEL_FIELD_NUMBER: _ClassVar[int]
+    DISTORTION_FIELD_NUMBER: _ClassVar[int]
     fx: float
     fy: float
     cx: float
     cy: float
     width: int
     height: int
-    def __init__(self, fx: _Optional[float] = ..., fy: _Optional[float] = ..., cx: _Optional[float] = ..., cy: _Optional[float] = ..., width: _Optional[int] = ..., height: _Optional[int] = ...) -> None: ...
+    distortion_model: str
+    distortion: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, fx: _Optional[float] = ..., fy: _Optional[float] = ..., cx: _Optional[float] = ..., cy: _Optional[float] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., distortion_model: _Optional[str] = ..., distortion: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class SessionOptions(_message.Message):
     __slots__ = ("frame_policy", "depth_encoding")
@@ -139,6 +145,14 @@ class Frame(_message.Message):
     timestamp_ns: int
     def __init__(self, session_id: _Optional[str] = ..., encoded: _Optional[bytes] = ..., raw: _Optional[_Union[RawImage, _Mapping]] = ..., T_cw_coarse: _Optional[_Iterable[float]] = ..., timestamp_ns: _Optional[int] = ...) -> None: ...
 
+class CameraPose(_message.Message):
+    __slots__ = ("position", "orientation_xyzw")
+    POSITION_FIELD_NUMBER: _ClassVar[int]
+    ORIENTATION_XYZW_FIELD_NUMBER: _ClassVar[int]
+    position: _containers.RepeatedScalarFieldContainer[float]
+    orientation_xyzw: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, position: _Optional[_Iterable[float]] = ..., orientation_xyzw: _Optional[_Iterable[float]] = ...) -> None: ...
+
 class PoseQuality(_message.Message):
     __slots__ = ("n_matches", "n_inliers", "inlier_ratio", "reproj_err_px_mean", "covariance")
     N_MATCHES_FIELD_NUMBER: _ClassVar[int]
@@ -154,7 +168,7 @@ class PoseQuality(_message.Message):
     def __init__(self, n_matches: _Optional[int] = ..., n_inliers: _Optional[int] = ..., inlier_ratio: _Optional[float] = ..., reproj_err_px_mean: _Optional[float] = ..., covariance: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class FrameResult(_message.Message):
-    __slots__ = ("index", "timestamp_ns", "T_cw", "status", "message", "quality", "anchors_u", "anchors_v", "anchors_z", "anchors_reliability", "depth_encoding", "depth", "valid_mask", "width", "height", "alpha_global", "scale_initialised", "alpha_obs", "flow_used", "timings_ms", "dropped_before", "relocalized", "pose_source", "cpu_ms")
+    __slots__ = ("index", "timestamp_ns", "T_cw", "status", "message", "quality", "anchors_u", "anchors_v", "anchors_z", "anchors_reliability", "depth_encoding", "depth", "valid_mask", "width", "height", "alpha_global", "scale_initialised", "alpha_obs", "flow_used", "timings_ms", "dropped_before", "relocalized", "pose_source", "cpu_ms", "camera_pose", "rectified")
     class TimingsMsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -193,6 +207,8 @@ class FrameResult(_message.Message):
     RELOCALIZED_FIELD_NUMBER: _ClassVar[int]
     POSE_SOURCE_FIELD_NUMBER: _ClassVar[int]
     CPU_MS_FIELD_NUMBER: _ClassVar[int]
+    CAMERA_POSE_FIELD_NUMBER: _ClassVar[int]
+    RECTIFIED_FIELD_NUMBER: _ClassVar[int]
     index: int
     timestamp_ns: int
     T_cw: _containers.RepeatedScalarFieldContainer[float]
@@ -217,7 +233,9 @@ class FrameResult(_message.Message):
     relocalized: bool
     pose_source: str
     cpu_ms: _containers.ScalarMap[str, float]
-    def __init__(self, index: _Optional[int] = ..., timestamp_ns: _Optional[int] = ..., T_cw: _Optional[_Iterable[float]] = ..., status: _Optional[_Union[FrameStatus, str]] = ..., message: _Optional[str] = ..., quality: _Optional[_Union[PoseQuality, _Mapping]] = ..., anchors_u: _Optional[_Iterable[float]] = ..., anchors_v: _Optional[_Iterable[float]] = ..., anchors_z: _Optional[_Iterable[float]] = ..., anchors_reliability: _Optional[_Iterable[float]] = ..., depth_encoding: _Optional[_Union[DepthEncoding, str]] = ..., depth: _Optional[bytes] = ..., valid_mask: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., alpha_global: _Optional[float] = ..., scale_initialised: _Optional[bool] = ..., alpha_obs: _Optional[float] = ..., flow_used: _Optional[bool] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., dropped_before: _Optional[int] = ..., relocalized: _Optional[bool] = ..., pose_source: _Optional[str] = ..., cpu_ms: _Optional[_Mapping[str, float]] = ...) -> None: ...
+    camera_pose: CameraPose
+    rectified: bool
+    def __init__(self, index: _Optional[int] = ..., timestamp_ns: _Optional[int] = ..., T_cw: _Optional[_Iterable[float]] = ..., status: _Optional[_Union[FrameStatus, str]] = ..., message: _Optional[str] = ..., quality: _Optional[_Union[PoseQuality, _Mapping]] = ..., anchors_u: _Optional[_Iterable[float]] = ..., anchors_v: _Optional[_Iterable[float]] = ..., anchors_z: _Optional[_Iterable[float]] = ..., anchors_reliability: _Optional[_Iterable[float]] = ..., depth_encoding: _Optional[_Union[DepthEncoding, str]] = ..., depth: _Optional[bytes] = ..., valid_mask: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., alpha_global: _Optional[float] = ..., scale_initialised: _Optional[bool] = ..., alpha_obs: _Optional[float] = ..., flow_used: _Optional[bool] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., dropped_before: _Optional[int] = ..., relocalized: _Optional[bool] = ..., pose_source: _Optional[str] = ..., cpu_ms: _Optional[_Mapping[str, float]] = ..., camera_pose: _Optional[_Union[CameraPose, _Mapping]] = ..., rectified: _Optional[bool] = ...) -> None: ...
 
 class GetSessionRequest(_message.Message):
     __slots__ = ("session_id",)

@@ -29,7 +29,7 @@ async function api(path, opts = {}) {
   const resp = await fetch(path, { ...opts, headers: headers(opts.headers || {}) });
   if (!resp.ok) {
     let msg = resp.statusText;
-    try { const j = await resp.json(); msg = `${j.code}: ${j.message}`; } catch (e) { /* not JSON */ }
+    try { const j = await resp.json(); msg = `${j.code}: ${j.detail}`; } catch (e) { /* not JSON */ }
     throw new Error(`${resp.status} ${msg}`);
   }
   return resp;

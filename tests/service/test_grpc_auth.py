@@ -71,13 +71,36 @@ def test_missing_or_wrong_key_is_unauthenticated_on_every_rpc(keyed_server, seq,
         for call in calls:
             with pytest.raises(RemoteError) as e:
                 call()
-            assert e.value.code == "UNAUTHENTICATED" and "x-api-key" in e.value.details
+            assert e.value.code == "UNAUTHENTICATED" and "x-api-key" in e.value.details and "Bearer" in e.value.details
         # health stays open for probes that carry no key
         health = health_pb2_grpc.HealthStub(c.channel)
         assert (
             health.Check(health_pb2.HealthCheckRequest(service="ride.v1.Ride")).status
             == health_pb2.HealthCheckResponse.SERVING
         )
+
+
+def test_a_key_as_authorization_bearer_is_the_same_owner(keyed_server, seq):
+    """``authorization: Bearer KEY`` (what gateways and most clients send) works like
+    ``x-api-key`` and names the same owner; a wrong bearer token or another scheme does not."""
+    from service._gen import ride_pb2, ride_pb2_grpc
+
+    addr = f"127.0.0.1:{keyed_server.port}"
+    with RideClient(addr, api_key=KEY_A) as a:
+        sid = _session(a, seq)
+        stub = ride_pb2_grpc.RideStub(a.channel)
+        req = ride_pb2.GetSessionRequest(session_id=sid)
+        for scheme in ("Bearer", "bearer"):
+            got = stub.GetSession(req, metadata=(("authorization", f"{scheme} {KEY_A}"),), timeout=10)
+            assert got.session_id == sid  # the key's own session: the same owner as x-api-key
+        with pytest.raises(grpc.RpcError) as e:  # the other key's bearer token: not its session
+            stub.GetSession(req, metadata=(("authorization", f"Bearer {KEY_B}"),), timeout=10)
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND
+        for bad in ("Bearer wrong-key-000000", f"Basic {KEY_A}", KEY_A):
+            with pytest.raises(grpc.RpcError) as e:
+                stub.ListMaps(ride_pb2.ListMapsRequest(), metadata=(("authorization", bad),), timeout=10)
+            assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED, bad
+        a.close_session(sid)
 
 
 def test_a_session_belongs_to_the_key_that_created_it(keyed_server, seq, frames, reference, same):

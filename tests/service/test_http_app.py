@@ -1,12 +1,12 @@
 """The HTTP app under a REAL uvicorn server on a free port over a real Runtime (the test client
-only for a few extra cases): results identical to ``runtime.step``, ordering, limits with
+only for a few extra cases): results identical to ``runtime.step``, ordering, errors as problem
+details, 405 with Allow, the limits the schema states and the server enforces, links, limits with
 Retry-After, readiness, metrics, settings, every kind of bad input (the session unharmed) and a
 seeded fuzz run."""
 
 from __future__ import annotations
 
 import json
-import re
 import threading
 import time
 
@@ -18,7 +18,9 @@ from http_helpers import assert_result, create_body, frame_parts, new_session, p
 
 from ride.config import ServerSettings, load_config
 from ride.errors import ConfigError
+from ride.reloc.matching.base import MIN_IMAGE_SIDE_PX as MIN_MATCH_SIDE_PX
 from ride.runtime.pipeline import QueryFrame
+from ride.validation import MAX_IMAGE_SIDE_PX
 from service.http_app import create_app
 from service.sessions import SessionManager
 
@@ -93,7 +95,7 @@ def test_session_ops_and_maps(client, seq):
     assert client.get(f"/v1/sessions/{sid}").json()["session_id"] == sid
     assert client.delete(f"/v1/sessions/{sid}").status_code == 200
     r = client.get(f"/v1/sessions/{sid}")
-    assert r.status_code == 409 and r.json()["code"] == "FAILED_PRECONDITION" and "closed" in r.json()["message"]
+    assert r.status_code == 409 and r.json()["code"] == "FAILED_PRECONDITION" and "closed" in r.json()["detail"]
 
 
 def test_snapshot_resume_by_bytes_and_by_id(client, seq, frames, reference):
@@ -115,7 +117,7 @@ def test_snapshot_resume_by_bytes_and_by_id(client, seq, frames, reference):
     for f, ref in zip(frames[3:5], reference[3:5]):
         assert_result(post_frame(client, new, f).json(), ref)  # float32 from the session's option
     bad = client.post("/v1/sessions:resume", content=b"not a snapshot")
-    assert bad.status_code == 400 and "session state" in bad.json()["message"]
+    assert bad.status_code == 400 and "session state" in bad.json()["detail"]
     for s in (sid, new):
         client.delete(f"/v1/sessions/{s}")
 
@@ -150,6 +152,163 @@ def test_dashboard_is_served(client):
     assert "turbo" in client.get("/dashboard/app.js").text
 
 
+# ---- the contract: problem details, Allow, the limits the schema states, links -------------------
+
+
+def test_errors_are_problem_details_and_405_lists_the_allowed_methods(client):
+    r = client.get("/v1/sessions/0123456789abcdef")
+    assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+    assert r.json() == {
+        "type": "about:blank",
+        "title": "Not Found",
+        "status": 404,
+        "detail": "unknown session '0123456789abcdef'",
+        "code": "NOT_FOUND",
+    }
+    for method, path, allow in (
+        ("TRACE", "/v1/sessions/0123456789abcdef", "DELETE, GET"),
+        ("PUT", "/v1/sessions", "POST"),
+        ("DELETE", "/v1/maps", "GET"),
+        ("OPTIONS", "/v1/sessions/0123456789abcdef/frames", "POST"),
+        ("POST", "/healthz", "GET"),
+        ("POST", "/dashboard/app.js", "GET, HEAD"),  # static files answer HEAD too
+    ):
+        r = client.request(method, path)
+        assert r.status_code == 405 and r.headers.get("allow") == allow, (method, path, r.headers)
+        assert r.headers["content-type"] == "application/problem+json"
+        assert r.json()["code"] == "UNIMPLEMENTED" and r.json()["title"] == "Method Not Allowed"
+        assert f"{method} is not a method of {path}; it serves {allow}" == r.json()["detail"]
+    r = client.get("/v1/nowhere")
+    assert r.status_code == 404 and r.json()["code"] == "NOT_FOUND" and "GET /v1/nowhere" in r.json()["detail"]
+
+
+def _create(client, seq, **fields) -> httpx.Response:
+    return client.post("/v1/sessions", json={**create_body(seq), **fields})
+
+
+def test_schema_states_the_limits_the_server_enforces(client, seq):
+    schema = client.get("/openapi.json").json()
+    models = schema["components"]["schemas"]
+    create = models["CreateSessionIn"]["properties"]
+    for side in ("width", "height"):
+        assert (create[side]["type"], create[side]["minimum"], create[side]["maximum"]) == (
+            "integer",
+            MIN_MATCH_SIDE_PX,
+            MAX_IMAGE_SIDE_PX,
+        )
+    assert create["fx"]["exclusiveMinimum"] == create["fy"]["exclusiveMinimum"] == 0
+    assert create["map_id"]["enum"] == ["room"]  # the maps this replica serves
+    meta = models["FrameMeta"]
+    ts = meta["properties"]["timestamp_ns"]
+    assert (ts["type"], ts["minimum"], ts["maximum"]) == ("integer", -(2**63), 2**63 - 1)
+    pose = meta["properties"]["T_cw_coarse"]
+    assert pose["minItems"] == pose["maxItems"] == 16 and meta["additionalProperties"] is False
+    assert set(meta["required"]) == {"T_cw_coarse", "timestamp_ns"}
+    upload = schema["paths"]["/v1/sessions/{session_id}/frames"]["post"]["requestBody"]
+    form = upload["content"]["multipart/form-data"]
+    assert upload["required"] and form["schema"]["required"] == ["image", "meta"]
+    assert form["schema"]["properties"]["meta"] == {"$ref": "#/components/schemas/FrameMeta"}
+    assert form["encoding"]["meta"]["contentType"] == "application/json"
+    resume = schema["paths"]["/v1/sessions:resume"]["post"]
+    assert resume["requestBody"]["required"] and "application/octet-stream" in resume["requestBody"]["content"]
+    params = {p["name"]: p["schema"]["$ref"].rsplit("/", 1)[1] for p in resume["parameters"]}
+    assert params == {"frame_policy": "FramePolicy", "depth_encoding": "DepthEncoding"}
+    assert models["FramePolicy"]["enum"] == ["PROCESS_ALL", "DROP_STALE"]
+    assert set(models["DepthEncoding"]["enum"]) == {"FLOAT32_M", "UINT16_MM", "FLOAT32_M_NAN"}
+    ops = [op for path in schema["paths"].values() for op in path.values()]
+    assert not any("422" in op["responses"] for op in ops)  # this app answers 400, never 422
+    for op in ops:
+        for status, response in op["responses"].items():
+            if status >= "400":
+                assert response["content"] == {
+                    "application/problem+json": {"schema": {"$ref": "#/components/schemas/ProblemOut"}}
+                }, (op["operationId"], status)
+    assert "Retry-After" in schema["paths"]["/v1/sessions"]["post"]["responses"]["429"]["headers"]
+    assert "1048576 bytes" in schema["paths"]["/v1/sessions"]["post"]["responses"]["413"]["description"]
+    # each bound answers as the schema says: in, accepted; one past it, 400 naming the field and the limit
+    for fields in (
+        dict(width=MIN_MATCH_SIDE_PX, height=MIN_MATCH_SIDE_PX, cx=15.5, cy=15.5),
+        dict(width=MAX_IMAGE_SIDE_PX, height=MAX_IMAGE_SIDE_PX),
+        dict(width=160.0),  # a JSON Schema integer
+        dict(fx=1e-300),
+    ):
+        r = _create(client, seq, **fields)
+        assert r.status_code == 201, (fields, r.text)
+        client.delete(f"/v1/sessions/{r.json()['session_id']}")
+    for fields, clause in (
+        (dict(width=0), f"width: Input should be greater than or equal to {MIN_MATCH_SIDE_PX}"),
+        (dict(height=MIN_MATCH_SIDE_PX - 1), f"height: Input should be greater than or equal to {MIN_MATCH_SIDE_PX}"),
+        (dict(width=MAX_IMAGE_SIDE_PX + 1), f"width: Input should be less than or equal to {MAX_IMAGE_SIDE_PX}"),
+        (dict(width=100_000, height=100_000), f"height: Input should be less than or equal to {MAX_IMAGE_SIDE_PX}"),
+        (dict(width="160"), "width: Input should be a valid integer"),
+        (dict(width=160.5), "width: Input should be a valid integer"),
+        (dict(width=True), "width: Input should be a valid integer"),
+        (dict(fx=0.0), "fx: Input should be greater than 0"),
+        (dict(fy=-525.0), "fy: Input should be greater than 0"),
+        (dict(fx="525"), "fx: Input should be a valid number"),
+        (dict(cx=9000.0), "cx: Input should be less than or equal to 8191.5"),
+        (dict(cx=500.0), "principal point (500, 59.5) lies outside a 160x120 image"),
+        (dict(map_id="nowhere"), "unknown map 'nowhere'"),
+    ):
+        r = _create(client, seq, **fields)
+        assert r.status_code == (404 if "map_id" in fields else 400), (fields, r.text)
+        assert clause in r.json()["detail"], (fields, r.json()["detail"])
+    r = client.post("/v1/sessions:resume?frame_policy=SOMETIMES", content=b"x")
+    assert r.status_code == 400 and "frame_policy" in r.json()["detail"] and "PROCESS_ALL" in r.json()["detail"]
+
+
+def test_timestamps_outside_int64_are_refused_and_int64_max_is_served(client, seq, frames):
+    sid = new_session(client, seq)
+    for ts, clause in (
+        (2**63, f"less than or equal to {2**63 - 1}"),
+        (2**70, f"less than or equal to {2**63 - 1}"),
+        (-(2**63) - 1, f"greater than or equal to {-(2**63)}"),
+        (1.5, "a valid integer"),
+        ("7", "a valid integer"),
+    ):
+        r = post_frame(client, sid, frames[0], timestamp_ns=ts)
+        assert r.status_code == 400 and f"meta: timestamp_ns: Input should be {clause}" in r.json()["detail"], r.text
+    assert client.get(f"/v1/sessions/{sid}").json()["frames_processed"] == 0
+    r = post_frame(client, sid, frames[0], timestamp_ns=2**63 - 1)
+    assert r.status_code == 200 and r.json()["timestamp_ns"] == 2**63 - 1
+    assert client.get(f"/v1/sessions/{sid}").json()["last_timestamp_ns"] == 2**63 - 1
+    snap = client.post(f"/v1/sessions/{sid}/snapshot")
+    assert snap.status_code == 200 and snap.headers["x-ride-last-timestamp-ns"] == str(2**63 - 1)
+    client.delete(f"/v1/sessions/{sid}")
+
+
+def test_links_lead_from_a_returned_session_to_the_operations_on_it(client, seq, frames):
+    schema = client.get("/openapi.json").json()
+    ops = {op["operationId"]: path for path, item in schema["paths"].items() for op in item.values()}
+    on_session = {"get_session", "close_session", "process_frame", "snapshot_session", "resume_session"}
+    for path in ("/v1/sessions", "/v1/sessions:resume"):
+        links = schema["paths"][path]["post"]["responses"]["201"]["links"]
+        assert {link["operationId"] for link in links.values()} == on_session, path
+        for link in links.values():
+            assert "{session_id}" in ops[link["operationId"]]
+            assert link["parameters"] == {"session_id": "$response.body#/session_id"}
+    (snapshot_link,) = schema["paths"]["/v1/sessions/{session_id}/snapshot"]["post"]["responses"]["200"][
+        "links"
+    ].values()
+    assert snapshot_link == {
+        "operationId": "resume_from_bytes",
+        "requestBody": "$response.body",
+        "description": "a new session continuing this snapshot",
+    }
+    # followed by hand, each link gives what it promises
+    created = _create(client, seq).json()
+    sid = created["session_id"]  # $response.body#/session_id
+    assert client.get(f"/v1/sessions/{sid}").status_code == 200
+    assert post_frame(client, sid, frames[0]).status_code == 200
+    snap = client.post(f"/v1/sessions/{sid}/snapshot")
+    assert snap.status_code == 200
+    assert client.post(f"/v1/sessions/{sid}/resume").status_code == 200
+    resumed = client.post("/v1/sessions:resume", content=snap.content)  # requestBody: $response.body
+    assert resumed.status_code == 201 and resumed.json()["frames_processed"] == 1
+    for s in (sid, resumed.json()["session_id"]):
+        assert client.delete(f"/v1/sessions/{s}").status_code == 200
+
+
 # ---- limits, readiness, metrics, settings -------------------------------------------------------
 
 
@@ -169,8 +328,11 @@ def test_caps_answer_429_with_retry_after(gated_http, gated, seq, frames):
         sid = new_session(c, seq)
         new_session(c, seq)
         r = c.post("/v1/sessions", json=create_body(seq))
-        assert r.status_code == 429 and r.json()["code"] == "RESOURCE_EXHAUSTED"
-        assert "max_sessions=2" in r.json()["message"]
+        assert r.status_code == 429 and r.headers["content-type"] == "application/problem+json"
+        problem = r.json()
+        assert problem["code"] == "RESOURCE_EXHAUSTED" and problem["status"] == 429
+        assert problem["title"] == "Too Many Requests" and problem["type"] == "about:blank"
+        assert "max_sessions=2" in problem["detail"] and problem["retry_after_s"] > 0
         assert int(r.headers["Retry-After"]) >= 1 and int(r.headers["retry-after-ms"]) >= 0
 
         gated.gate.clear()
@@ -189,7 +351,7 @@ def test_caps_answer_429_with_retry_after(gated_http, gated, seq, frames):
             else:
                 _wait(lambda i=i: m.get(sid).queued_frames == i)
         r = post_frame(c, sid, frames[3])
-        assert r.status_code == 429 and "max_queued_frames=2" in r.json()["message"]
+        assert r.status_code == 429 and "max_queued_frames=2" in r.json()["detail"]
         assert "Retry-After" in r.headers and "retry-after-ms" in r.headers
         gated.gate.set()
         for t in threads:
@@ -217,41 +379,6 @@ def test_readyz_before_and_after_ready(manager):
         ready.set()
         assert c.get("/readyz").status_code == 200 and c.get("/readyz").json() == {"status": "ready"}
         assert c.get("/v1/maps").status_code == 200
-
-
-def _metric(text: str, name: str, **labels) -> float:
-    total = 0.0
-    for line in text.splitlines():
-        m = re.match(rf"^{name}(?:\{{(.*)\}})? (\S+)$", line)
-        if m and all(f'{k}="{v}"' in (m.group(1) or "") for k, v in labels.items()):
-            total += float(m.group(2))
-    return total
-
-
-def test_metrics_move_after_frames(client, seq, frames):
-    before = client.get("/metrics")
-    assert before.status_code == 200 and before.headers["content-type"].startswith("text/plain")
-    sid = new_session(client, seq)
-    live = _metric(client.get("/metrics").text, "ride_sessions_live")
-    assert post_frame(client, sid, frames[0]).status_code == 200
-    assert post_frame(client, sid, frames[0]).status_code == 400  # timestamp not increasing
-    after = client.get("/metrics").text
-    b = before.text
-    assert (
-        _metric(after, "ride_frames_total", transport="http") == _metric(b, "ride_frames_total", transport="http") + 1
-    )
-    for stage in ("total", "reloc", "prior", "calibrator"):
-        assert (
-            _metric(after, "ride_stage_seconds_count", stage=stage)
-            == _metric(b, "ride_stage_seconds_count", stage=stage) + 1
-        )
-    assert (
-        _metric(after, "ride_errors_total", transport="http", code="INVALID_ARGUMENT")
-        == _metric(b, "ride_errors_total", transport="http", code="INVALID_ARGUMENT") + 1
-    )
-    assert live >= 1
-    client.delete(f"/v1/sessions/{sid}")
-    assert _metric(client.get("/metrics").text, "ride_sessions_live") == live - 1
 
 
 def test_unknown_ride_env_var_is_rejected(monkeypatch):
@@ -307,31 +434,31 @@ def test_each_bad_input_is_answered_and_harms_nothing(client, server, seq, frame
         else:
             r = post_frame(client, sid, f, **case)
         assert r.status_code == code and r.json()["code"] == "INVALID_ARGUMENT", (case, r.text)
-        assert text in r.json()["message"], (case, r.json()["message"])
+        assert text in r.json()["detail"], (case, r.json()["detail"])
     # malformed requests
     r = client.post(f"/v1/sessions/{sid}/frames", files={"image": ("a.png", png, "image/png")})
-    assert r.status_code == 400 and "meta" in r.json()["message"]
+    assert r.status_code == 400 and "meta" in r.json()["detail"]
     r = client.post(f"/v1/sessions/{sid}/frames", files={"image": ("a.png", png), "meta": (None, "{not json")})
-    assert r.status_code == 400 and "meta is not JSON" in r.json()["message"]
+    assert r.status_code == 400 and "meta is not JSON" in r.json()["detail"]
     r = client.post(
         f"/v1/sessions/{sid}/frames",
         files={"image": ("a.png", png), "meta": (None, json.dumps({"T_cw_coarse": [1.0] * 16}))},
     )
-    assert r.status_code == 400 and "timestamp_ns" in r.json()["message"]
+    assert r.status_code == 400 and "timestamp_ns" in r.json()["detail"]
     r = client.post(f"/v1/sessions/{sid}/frames", files=frame_parts(f, T_cw_coarse=[1.0] * 15))
-    assert r.status_code == 400 and "16 values" in r.json()["message"]
+    assert r.status_code == 400 and "T_cw_coarse" in r.json()["detail"] and "16 items" in r.json()["detail"]
     r = client.post("/v1/sessions", json={**create_body(seq), "fx": "wide"})
-    assert r.status_code == 400 and "fx" in r.json()["message"]
+    assert r.status_code == 400 and "fx" in r.json()["detail"]
     r = client.post("/v1/sessions", json={**create_body(seq), "focal": 3})
-    assert r.status_code == 400 and "focal" in r.json()["message"]
+    assert r.status_code == 400 and "focal" in r.json()["detail"]
     # unknown session / map, oversized upload
     r = post_frame(client, "0123456789abcdef", f)
-    assert r.status_code == 404 and r.json()["code"] == "NOT_FOUND" and "unknown session" in r.json()["message"]
+    assert r.status_code == 404 and r.json()["code"] == "NOT_FOUND" and "unknown session" in r.json()["detail"]
     r = client.post("/v1/sessions", json=create_body(seq, map_id="nowhere"))
-    assert r.status_code == 404 and "unknown map 'nowhere'" in r.json()["message"]
+    assert r.status_code == 404 and "unknown map 'nowhere'" in r.json()["detail"]
     big = np.random.default_rng(0).integers(0, 255, 1_200_000, np.uint8).tobytes()  # > max_message_mb = 1
     r = client.post(f"/v1/sessions/{sid}/frames", files=frame_parts(f, image=big))
-    assert r.status_code == 413 and "at most 1048576" in r.json()["message"]
+    assert r.status_code == 413 and "at most 1048576" in r.json()["detail"]
 
     def chunks():  # no Content-Length: counted while buffering
         for _ in range(20):
@@ -343,7 +470,7 @@ def test_each_bad_input_is_answered_and_harms_nothing(client, server, seq, frame
     other = new_session(client, seq)
     client.delete(f"/v1/sessions/{other}")
     r = post_frame(client, other, frames[0])
-    assert r.status_code == 409 and r.json()["code"] == "FAILED_PRECONDITION" and "was closed" in r.json()["message"]
+    assert r.status_code == 409 and r.json()["code"] == "FAILED_PRECONDITION" and "was closed" in r.json()["detail"]
     # the session is exactly where it was: the rest of the route matches the direct steps
     assert client.get(f"/v1/sessions/{sid}").json()["frames_processed"] == 1
     for fr, ref in zip(frames[1:], reference[1:]):

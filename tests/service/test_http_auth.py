@@ -1,5 +1,6 @@
-"""API keys and TLS of the HTTP app, against real uvicorn servers on free ports; and
-``ride serve --http-port`` starting the HTTP app beside gRPC over the same sessions."""
+"""API keys and TLS of the HTTP app, against real uvicorn servers on free ports, and the API-key
+security its schema declares only with keys; and ``ride serve --http-port`` starting the HTTP app
+beside gRPC over the same sessions."""
 
 from __future__ import annotations
 
@@ -15,9 +16,11 @@ from pathlib import Path
 
 import httpx
 import pytest
+from fastapi.testclient import TestClient
 from http_helpers import create_body, new_session, post_frame, start_http
 
 from ride.config import ServerSettings
+from service.http_app import create_app
 from service.sessions import SessionManager
 
 REPO = Path(__file__).resolve().parents[2]
@@ -36,10 +39,11 @@ def test_api_keys_401_and_sessions_belong_to_their_key(manager, seq, frames):
     try:
         with httpx.Client(base_url=srv.url, timeout=60) as c:
             r = c.get("/v1/maps")
-            assert r.status_code == 401 and r.json()["code"] == "UNAUTHENTICATED" and "missing" in r.json()["message"]
-            assert r.headers["www-authenticate"] == "Bearer"
+            assert r.status_code == 401 and r.json()["code"] == "UNAUTHENTICATED" and "missing" in r.json()["detail"]
+            assert r.headers["www-authenticate"] == "Bearer" and r.headers["content-type"] == "application/problem+json"
+            assert (r.json()["type"], r.json()["title"], r.json()["status"]) == ("about:blank", "Unauthorized", 401)
             r = c.get("/v1/maps", headers={"x-api-key": "wrong-key-9999"})
-            assert r.status_code == 401 and "not a valid key" in r.json()["message"]
+            assert r.status_code == 401 and "not a valid key" in r.json()["detail"]
             # an unauthenticated upload is refused before its body is parsed
             r = c.post("/v1/sessions/x/frames", content=b"junk", headers={"content-type": "multipart/form-data"})
             assert r.status_code == 401
@@ -62,7 +66,7 @@ def test_api_keys_401_and_sessions_belong_to_their_key(manager, seq, frames):
                 ("POST", f"/v1/sessions/{sid}/resume"),
             ):
                 r = c.request(method, path, headers=b)
-                assert r.status_code == 404 and r.json()["message"] == f"unknown session {sid!r}", (method, path)
+                assert r.status_code == 404 and r.json()["detail"] == f"unknown session {sid!r}", (method, path)
             c.headers.update(b)
             r = post_frame(c, sid, frames[1])
             assert r.status_code == 404
@@ -74,6 +78,31 @@ def test_api_keys_401_and_sessions_belong_to_their_key(manager, seq, frames):
             assert c.delete(f"/v1/sessions/{sid}").status_code == 200
     finally:
         srv.stop()
+
+
+def test_openapi_declares_api_key_security_only_with_keys(manager):
+    """Without keys no operation asks for one (nor answers 401); with keys every /v1 operation
+    accepts either scheme, and the probes stay open."""
+    for keys in ((), (KEY_A,)):
+        app = create_app(manager, ServerSettings(api_keys=keys), runtime_ready=lambda: True)
+        schema = TestClient(app).get("/openapi.json").json()
+        ops = [(path, op) for path, item in schema["paths"].items() for op in item.values()]
+        v1 = [op for path, op in ops if path.startswith("/v1/")]
+        probes = [op for path, op in ops if path in ("/healthz", "/readyz", "/metrics")]
+        assert len(v1) == 9 and len(probes) == 3 and len(ops) == 12
+        assert not any("security" in op or "401" in op["responses"] for op in probes)
+        schemes = schema["components"].get("securitySchemes")
+        if not keys:
+            assert schemes is None
+            assert not any("security" in op or "401" in op["responses"] for op in v1)
+            continue
+        assert schemes == {
+            "APIKeyHeader": {"type": "apiKey", "in": "header", "name": "x-api-key"},
+            "HTTPBearer": {"type": "http", "scheme": "bearer"},
+        }
+        for op in v1:
+            assert op["security"] == [{"APIKeyHeader": []}, {"HTTPBearer": []}], op["operationId"]
+            assert op["responses"]["401"]["headers"]["WWW-Authenticate"]["required"] is True
 
 
 def _self_signed(tmp: Path) -> tuple[Path, Path]:
@@ -194,7 +223,7 @@ def test_ride_serve_with_http_port_shares_sessions_with_grpc(seq, frames):
                 assert sum(counts) == 1.0, (transport, metrics[:2000])
             new_session(c, seq), new_session(c, seq)
             r = c.post("/v1/sessions", json=create_body(seq))
-            assert r.status_code == 429 and "max_sessions=3" in r.json()["message"]  # RIDE_MAX_SESSIONS
+            assert r.status_code == 429 and "max_sessions=3" in r.json()["detail"]  # RIDE_MAX_SESSIONS
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=120)  # generous: a loaded 2-core CI machine exits slowly

@@ -122,5 +122,5 @@ def test_http_reports_identity_and_refuses_foreign_snapshots(http_server, runtim
             r = c.post("/v1/sessions:resume", content=blob, headers={"content-type": "application/octet-stream"})
             assert r.status_code == 409, r.text
             assert r.json()["code"] == "FAILED_PRECONDITION"
-            assert _expected(part, rt, runtime) in r.json()["message"]
+            assert _expected(part, rt, runtime) in r.json()["detail"]
             assert len(manager) == 0 and c.get("/v1/info").json()["sessions_live"] == 0
