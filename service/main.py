@@ -253,6 +253,16 @@ def replay_main(argv: list[str]) -> int:
                 file=sys.stderr,
             )
             return 2
+        from ride.commands import install_hint, missing_requirements
+
+        missing = missing_requirements("robot")
+        if missing:
+            print(
+                f"ride replay: error: a robot log needs the 'robot' extra (not installed: {', '.join(missing)}): "
+                f"{install_hint('robot')}",
+                file=sys.stderr,
+            )
+            return 2
         from ride.robot.replay import replay_main as replay_log_main
 
         return replay_log_main(argv)

@@ -235,7 +235,7 @@ def test_replay_command(world, tmp_path, capsys):
     assert "/ground_truth/pose  [geometry_msgs/msg/PoseStamped]" in capsys.readouterr().out
 
 
-def test_ride_replay_takes_a_log_and_a_tum_folder_apart(world, tmp_path, capsys):
+def test_ride_replay_takes_a_log_and_a_tum_folder_apart(world, tmp_path, capsys, monkeypatch):
     """``ride replay LOG`` (the service's command) hands a robot log to ride.robot.replay; with
     --server it says that a log replays here, not through a server (exit 2)."""
     from ride.cli import main
@@ -247,6 +247,13 @@ def test_ride_replay_takes_a_log_and_a_tum_folder_apart(world, tmp_path, capsys)
     assert len((tmp_path / "t.txt").read_text().splitlines()) == 2 + 1  # two comment lines, one pose
     assert main(["replay", str(log_path), "--server", "127.0.0.1:1", "--map", "m"]) == 2
     assert "is a robot log; it replays through the runtime here" in capsys.readouterr().err
+    # without the robot extra: one line naming it, no traceback
+    import ride.commands
+
+    real = ride.commands.missing_requirements
+    monkeypatch.setattr(ride.commands, "missing_requirements", lambda e: ["rosbags"] if e == "robot" else real(e))
+    assert main(["replay", str(log_path), "--map", "m.ply"]) == 2
+    assert "needs the 'robot' extra (not installed: rosbags): pip install -e '.[robot]'" in capsys.readouterr().err
 
 
 def test_writer_refuses_to_overwrite(world, tmp_path):
