@@ -5,6 +5,7 @@ file, the rerun CLI for the .rrd)."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -191,6 +192,20 @@ def test_tum_file_reads_in_evo(replayed, world):
     rmse = ape.get_statistic(metrics.StatisticsType.rmse)
     ours = np.sqrt(np.mean([(r["t_err_cm"] / 100) ** 2 for r in report["records"]]))
     assert abs(rmse - ours) < 1e-6  # evo's APE = RIDE's own camera-centre error (9-decimal file)
+    # and the command robot developers run: evo_ape tum GT TRAJ, its RMSE the same
+    evo_ape = Path(sys.executable).parent / "evo_ape"
+    if not evo_ape.exists():
+        pytest.skip(f"{evo_ape} is absent (the evo package installs it)")
+    run = subprocess.run(
+        [str(evo_ape), "tum", str(gt_path), str(out["tum"]), "--t_max_diff", "0.001", "--no_warnings"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "MPLBACKEND": "Agg", "HOME": str(gt_path.parent)},
+    )
+    assert run.returncode == 0, run.stderr
+    m = re.search(r"^\s*rmse\s+([0-9.eE+-]+)", run.stdout, re.M)
+    assert m and abs(float(m.group(1)) - ours) < 1e-6, run.stdout
 
 
 def test_rrd_loads_in_rerun(replayed):
