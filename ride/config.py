@@ -219,6 +219,13 @@ class ServerSettings(_Section):
     max_queued_frames: int = Field(4, ge=1, description="frames of one session waiting to start")
     idle_timeout_s: float = Field(300.0, gt=0, description="a session unused this long is evicted, s")
     max_message_mb: float = Field(16.0, gt=0, description="largest gRPC message and HTTP upload, MiB")
+    foxglove_port: int | None = Field(
+        None,
+        ge=0,
+        le=65535,
+        description="Foxglove WebSocket port streaming every live session's depth, pose, anchors and "
+        "camera (0 = any free port); none = no Foxglove server",
+    )
     step_workers: int = Field(
         0,
         ge=0,
@@ -740,6 +747,7 @@ FLAGS: dict[str, Flag] = {
     "--idle-timeout": Flag("server.idle_timeout_s", type=float, metavar="S"),
     "--max-message-mb": Flag("server.max_message_mb", type=float, metavar="MB"),
     "--step-workers": Flag("server.step_workers", type=int, metavar="N"),
+    "--foxglove-port": Flag("server.foxglove_port", type=int, metavar="PORT"),
     "--max-streams": Flag("server.max_streams", type=int, metavar="N"),
     "--api-key": Flag("server.api_keys", action="append", metavar="KEY", help="repeat for more keys"),
     "--tls-cert": Flag("server.tls_cert_file", metavar="PEM"),
@@ -757,6 +765,7 @@ SERVER_FLAGS = (
     "--idle-timeout",
     "--max-message-mb",
     "--step-workers",
+    "--foxglove-port",
     "--max-streams",
     "--api-key",
     "--tls-cert",

@@ -37,6 +37,7 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent import futures
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import grpc
 import numpy as np
@@ -56,6 +57,9 @@ from service._gen import ride_pb2_grpc as pb_grpc
 from service.auth import ApiKeyInterceptor, ApiKeys, owner_of_for, server_credentials
 from service.errors import INTERNAL, NotReadyError, ResourceExhaustedError, TooManyStreamsError, status_of
 from service.metrics import default_metrics, observe_error, observe_frame
+
+if TYPE_CHECKING:
+    from service.foxglove_live import FoxgloveLive
 from service.sessions import FrameStream, SessionManager
 from service.tracing import access_log, continue_trace
 from service.wire import (
@@ -484,12 +488,15 @@ class RideServer:
     manager: SessionManager
     health: health.HealthServicer
     servicer: RideServicer | None = None
+    foxglove: FoxgloveLive | None = None  # the live Foxglove server (settings.foxglove_port), if any
 
     def stop(self, grace_s: float | None = None) -> None:
         """Stop serving (health NOT_SERVING first), wait up to ``grace_s`` for calls, stop the sweeper."""
         self.health.enter_graceful_shutdown()
         self.server.stop(grace_s).wait()
         self.manager.stop()
+        if self.foxglove is not None:
+            self.foxglove.stop()
 
 
 def warm_up(runtime: Runtime) -> float:
@@ -557,6 +564,13 @@ def serve(
     ).start()
     servicer.manager = manager
     default_metrics().track_manager(manager)  # ride_sessions_live (service/metrics.py)
+    live = None
+    if settings.foxglove_port is not None:  # sessions live in Foxglove (service/foxglove_live.py)
+        from service.foxglove_live import FoxgloveLive
+
+        live = FoxgloveLive(host, settings.foxglove_port)
+        manager.frame_listeners.append(live.publish)
+        log.info("Foxglove WebSocket server on ws://%s:%d", host, live.port, extra={"foxglove_port": live.port})
     servicer.ready_at = time.monotonic()
     for name in ("", SERVICE_NAME):
         health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
@@ -572,4 +586,4 @@ def serve(
         "TLS" if credentials else "plaintext",
         f"{len(keys.keys)} API keys" if keys else "no API keys",
     )
-    return RideServer(server, bound, manager, health_servicer, servicer)
+    return RideServer(server, bound, manager, health_servicer, servicer, live)

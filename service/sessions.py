@@ -224,6 +224,10 @@ class SessionManager:
         # successive relocalization phases per created route (Runtime.new_session's reloc_phase),
         # or phase 0 for all (the schedule of a route run alone)
         self._phases = itertools.count() if reloc_phases else itertools.repeat(0)
+        # called with (session id, the state the frame ran on, its outcome) after every frame, in
+        # the thread that stepped it (e.g. service.foxglove_live); a listener's error is logged,
+        # never the frame's
+        self.frame_listeners: list[Callable[[str, SessionState, FrameOutcome], None]] = []
         self.max_sessions = max_sessions
         self.max_queued_frames = max_queued_frames
         self.idle_timeout_s = float(idle_timeout_s)
@@ -550,6 +554,11 @@ class SessionManager:
             self._release(s)
         outcome = FrameOutcome(result, reported, s.options, queue_ms=(t0 - t.submitted) * 1e3, compute_ms=dt * 1e3)
         trace_frame(outcome, session_id=s.session_id, map_id=state.map_id, start_ns=start_ns)
+        for listener in self.frame_listeners:
+            try:
+                listener(s.session_id, state, outcome)
+            except Exception:  # noqa: BLE001 - an observer must not fail the frame it observes
+                log.exception("frame listener %r failed", listener, extra={"session_id": s.session_id})
         if log.isEnabledFor(logging.DEBUG):
             log.debug(
                 "frame",

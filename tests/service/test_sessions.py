@@ -342,3 +342,20 @@ def test_sessions_of_one_replica_get_successive_reloc_phases(runtime, seq, frame
     for sid in [_create(m, seq) for _ in range(3)]:
         m.process(sid, frames[0])
         assert SessionState.from_bytes(m.snapshot(sid).state).since_reloc == 0
+
+
+def test_frame_listeners_see_every_frame_and_cannot_fail_one(runtime, seq, frames, reference, same, caplog):
+    """A listener gets (session id, the state the frame ran on, its outcome) after each frame; one
+    that raises is logged, and the frame is answered as without it."""
+    m = SessionManager(runtime, reloc_phases=False)
+    seen = []
+
+    def broken(sid, state, outcome):
+        raise RuntimeError("viewer went away")
+
+    m.frame_listeners += [lambda sid, state, o: seen.append((sid, state.frame_index, o.result.index)), broken]
+    sid = _create(m, seq)
+    for f, ref in zip(frames[:2], reference[:2]):
+        same(m.process(sid, f).result, ref)
+    assert seen == [(sid, 0, 0), (sid, 1, 1)]
+    assert sum("frame listener" in r.getMessage() and "failed" in r.getMessage() for r in caplog.records) == 2
