@@ -34,3 +34,11 @@ class ModelUnavailableError(RideError):
 class IdentityMismatchError(RideError):
     """A session snapshot made by a runtime with other weights (calibrator, prior, matcher) or
     another map than this one serves. The message names each field that differs, with both values."""
+
+
+def quoted(value: object, limit: int = 64) -> str:
+    """``repr(value)`` for an error message, cut to ``limit`` characters with the full length
+    said: client input is quoted, never echoed whole (a 9,000-character id must not make the
+    error itself too large to send)."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[: limit - 1]}… ({len(text)} characters)"

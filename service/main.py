@@ -132,6 +132,10 @@ def serve_main(argv: list[str]) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        # the first signal stops the server; more of them while it drains change nothing (a
+        # second SIGTERM from an impatient supervisor must not cut the graceful stop short)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if http is not None:
             http.stop()
         server.stop(grace_s=5.0)

@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ride.config import usable_cpus
+from ride.errors import quoted
 from ride.runtime.pipeline import FrameResult, QueryFrame, Runtime, SessionState
 from service.codec import DepthEncoding
 from service.errors import (
@@ -327,7 +328,7 @@ class SessionManager:
             self._bury(session_id, s.owner, "closed")
         with s.cond:
             s.status = SessionStatus.CLOSED
-            self._discard(s, list(s.queue), SessionClosedError(f"session {session_id} was closed"))
+            self._discard(s, list(s.queue), SessionClosedError(f"session {s.session_id} was closed"))
         log.info("session closed", extra={"session_id": session_id, "frame_index": s.state.frame_index})
         return self._info(s)
 
@@ -395,7 +396,7 @@ class SessionManager:
 
     def _check_map(self, map_id: str) -> None:
         if map_id not in self.runtime.maps:
-            raise MapNotFoundError(f"unknown map {map_id!r}; this server has {sorted(self.runtime.maps)}")
+            raise MapNotFoundError(f"unknown map {quoted(map_id)}; this server has {sorted(self.runtime.maps)}")
 
     def _add(self, state: SessionState, options: SessionOptions, owner: str | None) -> SessionInfo:
         with self._lock:
@@ -425,7 +426,7 @@ class SessionManager:
                 if t.reason == "closed":
                     raise SessionClosedError(f"session {session_id} was closed")
                 raise SessionNotFoundError(f"session {session_id} was evicted after {self.idle_timeout_s:g} s idle")
-        raise SessionNotFoundError(f"unknown session {session_id!r}")
+        raise SessionNotFoundError(f"unknown session {quoted(session_id)}")
 
     def _idle_expired(self, s: _Session) -> bool:
         """Idle past the timeout with nothing queued, running or attached (a connected stream's

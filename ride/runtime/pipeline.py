@@ -33,7 +33,7 @@ import numpy as np
 from ride.calibrate.calibrator import ONNX_NAME as CALIBRATOR_ONNX
 from ride.calibrate.calibrator import STATE_FIELDS as CALIBRATOR_STATE_FIELDS
 from ride.calibrate.calibrator import CalibratorRuntime
-from ride.errors import InvalidInputError
+from ride.errors import InvalidInputError, quoted
 from ride.flow import FlowConfig, FlowResult, compute_flow, detect_cut
 from ride.geometry import invert_pose
 from ride.paths import ARTIFACTS
@@ -195,7 +195,7 @@ class Runtime:
         if map_id is None and self.maps:
             raise InvalidInputError(f"a session needs a map; this runtime has {sorted(self.maps)}")
         if map_id is not None and map_id not in self.maps:
-            raise InvalidInputError(f"unknown map {map_id!r}; this runtime has {sorted(self.maps)}")
+            raise InvalidInputError(f"unknown map {quoted(map_id)}; this runtime has {sorted(self.maps)}")
         min_side = MIN_MATCH_SIDE_PX if map_id is not None else MIN_IMAGE_SIDE_PX
         width, height = validate_frame_size(width, height, "session frame", min_side_px=min_side)
         if not (isinstance(reloc_phase, (int, np.integer)) and reloc_phase >= 0):
@@ -225,7 +225,9 @@ class Runtime:
         would all fail), other weights or another map (IdentityMismatchError naming each field
         that differs). Returns ``state``."""
         if (state.map_id is None) != (not self.maps) or (state.map_id is not None and state.map_id not in self.maps):
-            raise InvalidInputError(f"session state is on map {state.map_id!r}; this runtime has {sorted(self.maps)}")
+            raise InvalidInputError(
+                f"session state is on map {quoted(state.map_id)}; this runtime has {sorted(self.maps)}"
+            )
         self.identity.check(state.identity, state.map_id)
         min_side = MIN_MATCH_SIDE_PX if state.map_id is not None else MIN_IMAGE_SIDE_PX
         validate_frame_size(state.width, state.height, "session state frame", min_side_px=min_side)

@@ -98,3 +98,37 @@ def test_second_pass_setting_reaches_the_runtime_config(monkeypatch):
     monkeypatch.setenv("RIDE_SECOND_PASS", "maybe")
     with pytest.raises(ConfigError, match="RIDE_SECOND_PASS"):
         config([])
+
+
+def test_repeated_signals_during_shutdown_change_nothing(seq):
+    """SIGTERM, then more SIGTERM and SIGINT while the server drains (an impatient supervisor):
+    the graceful stop runs to its end and the process exits 0 without a traceback."""
+    code = textwrap.dedent(f"""
+        import sys, time
+        import service.grpc_server as g
+        from service.main import serve_main
+        stop = g.RideServer.stop
+        def slow_stop(self, grace_s=None):  # a drain long enough for the extra signals to land in it
+            print("draining", flush=True)
+            time.sleep(1.5)
+            stop(self, grace_s)
+            print("stopped", flush=True)
+        g.RideServer.stop = slow_stop
+        sys.exit(serve_main(["--map", "room={Path(seq.root) / "map.ply"}", "--prior", "map", "--grpc-port", "0",
+                             "--threads", "1", "--max-sessions", "2", "--http-port", "0"]))
+    """)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        assert "health SERVING" in proc.stdout.readline()
+        proc.send_signal(signal.SIGTERM)
+        while "draining" not in proc.stdout.readline():
+            pass
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGTERM):
+            proc.send_signal(sig)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "stopped" in out and "Traceback" not in err and "KeyboardInterrupt" not in err

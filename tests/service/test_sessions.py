@@ -359,3 +359,16 @@ def test_frame_listeners_see_every_frame_and_cannot_fail_one(runtime, seq, frame
         same(m.process(sid, f).result, ref)
     assert seen == [(sid, 0, 0), (sid, 1, 1)]
     assert sum("frame listener" in r.getMessage() and "failed" in r.getMessage() for r in caplog.records) == 2
+
+
+def test_errors_quote_client_input_truncated(runtime, seq):
+    """A 9,000-character session id or map name is quoted cut short with its length, so the error
+    stays small enough for a gRPC status (whose metadata has a soft limit)."""
+    m = SessionManager(runtime)
+    with pytest.raises(SessionNotFoundError) as e:
+        m.get("s" * 9000)
+    assert len(str(e.value)) < 120 and "(9002 characters)" in str(e.value)
+    cam = seq.camera
+    with pytest.raises(MapNotFoundError) as e:
+        m.create("m" * 9000, cam.K, cam.width, cam.height)
+    assert len(str(e.value)) < 200 and "(9002 characters)" in str(e.value)
