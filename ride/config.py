@@ -193,6 +193,17 @@ def usable_cpus() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _read_secret(path: Path) -> bytes:
+    """A secret file's content, stripped; ValueError naming the file when unreadable or short."""
+    try:
+        secret = path.read_bytes().strip()
+    except OSError as e:
+        raise ValueError(f"snapshot_secret_file {path}: {e.strerror or e}") from None
+    if len(secret) < 32:
+        raise ValueError(f"snapshot_secret_file {path} holds {len(secret)} bytes; at least 32")
+    return secret
+
+
 class ServerSettings(_Section):
     """One replica's deployment, read by the gRPC server (``service.grpc_server.serve``) and the
     HTTP app alike. ``api_keys`` empty = no authentication; otherwise every call presents one of
@@ -260,6 +271,12 @@ class ServerSettings(_Section):
         None,
         description="file of accepted API keys, one per line (blank lines and # comments skipped), "
         "added to api_keys: keys out of the command line and the environment (a mounted secret)",
+    )
+    snapshot_secret_file: Path | None = Field(
+        None,
+        description="file whose content (at least 32 bytes) signs the snapshots the service hands out "
+        "(HMAC-SHA256, bound to the API key that made them) and is required to resume one; every replica "
+        "of a fleet reads the same file; none = unsigned snapshots",
     )
     tls_cert_file: Path | None = Field(None, description="PEM certificate chain; with tls_key_file enables TLS")
     tls_key_file: Path | None = Field(None, description="PEM private key of tls_cert_file")
@@ -332,6 +349,18 @@ class ServerSettings(_Section):
             raise ValueError(f"api_keys_file {self.api_keys_file} holds no key")
         object.__setattr__(self, "api_keys", tuple(dict.fromkeys((*self.api_keys, *keys))))
         return self
+
+    @property
+    def snapshot_secret(self) -> bytes | None:
+        """The snapshot secret's bytes, None without a file (checked when the settings are made)."""
+        return None if self.snapshot_secret_file is None else _read_secret(self.snapshot_secret_file)
+
+    @field_validator("snapshot_secret_file")
+    @classmethod
+    def _secret_readable(cls, value: Path | None) -> Path | None:
+        if value is not None:
+            _read_secret(value)
+        return value
 
     @model_validator(mode="after")
     def _tls_pair(self) -> ServerSettings:

@@ -560,6 +560,7 @@ def serve(
         idle_timeout_s=settings.idle_timeout_s,
         step_workers=settings.step_limit,
         reloc_phases=settings.reloc_phases,
+        snapshot_secret=settings.snapshot_secret,
         clock=clock,
     ).start()
     servicer.manager = manager

@@ -111,23 +111,27 @@ def serve_main(argv: list[str]) -> int:
     access = ", second-pass reloc" if cfg.pipeline.localizer.second_pass else ""
     access += ", TLS" if cfg.server.tls else ""
     access += f", {len(cfg.server.api_keys)} API keys" if cfg.server.api_keys else ""
-    _say(
-        cfg,
-        f"{sorted(maps)} on {cfg.server.host}:{server.port} (gRPC, health SERVING{access}); prior {cfg.pipeline.prior}",
-        maps=sorted(maps),
-        grpc_port=server.port,
-        prior=cfg.pipeline.prior,
-    )
-    if http is not None:
-        _say(
-            cfg, f"HTTP on {http.server.url} (dashboard at /, API at /v1, /readyz, /metrics)", http_url=http.server.url
-        )
     # SIGINT and SIGTERM both stop the server cleanly, also when the parent started it with
     # SIGINT ignored (a background job of a non-interactive shell inherits SIG_IGN, and Python
-    # then installs no KeyboardInterrupt handler of its own)
+    # then installs no KeyboardInterrupt handler of its own); installed before the server says
+    # it serves, so a signal sent on that line still stops it gracefully
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
+        _say(
+            cfg,
+            f"{sorted(maps)} on {cfg.server.host}:{server.port} (gRPC, health SERVING{access}); "
+            f"prior {cfg.pipeline.prior}",
+            maps=sorted(maps),
+            grpc_port=server.port,
+            prior=cfg.pipeline.prior,
+        )
+        if http is not None:
+            _say(
+                cfg,
+                f"HTTP on {http.server.url} (dashboard at /, API at /v1, /readyz, /metrics)",
+                http_url=http.server.url,
+            )
         server.server.wait_for_termination()
     except KeyboardInterrupt:
         pass

@@ -25,6 +25,8 @@ else gets the same ``SessionNotFoundError`` as for an unknown id.
 from __future__ import annotations
 
 import enum
+import hashlib
+import hmac
 import itertools
 import logging
 import secrets
@@ -37,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ride.config import usable_cpus
-from ride.errors import quoted
+from ride.errors import InvalidInputError, quoted
 from ride.runtime.pipeline import FrameResult, QueryFrame, Runtime, SessionState
 from service.codec import DepthEncoding
 from service.errors import (
@@ -123,6 +125,14 @@ class MapInfo:
     sha256: str  # of the map's Gaussians (ride.runtime.identity.map_sha256)
 
 
+SIGNED_PREFIX = b"RIDE-SNAPSHOT-HMAC-SHA256\n"
+TAG_BYTES = 32
+
+
+def _tag(secret: bytes, owner: str | None, body: bytes) -> bytes:
+    return hmac.new(secret, (owner or "").encode() + b"\n" + body, hashlib.sha256).digest()
+
+
 @dataclass(frozen=True, slots=True)
 class Snapshot:
     session_id: str
@@ -200,6 +210,8 @@ class SessionManager:
         step_workers: steps computed at once across sessions; 0 = the usable CPU cores.
         reloc_phases: created routes get relocalization phases 0, 1, 2, … so that routes started
             together relocalize on different frames; False: all on the schedule of a route run alone.
+        snapshot_secret: signs the snapshots this manager hands out and checks those it resumes
+            (HMAC-SHA256 over the API key's owner id and the bytes); None: unsigned bytes.
         clock: seconds, monotonic; a fake one makes eviction testable.
         sweep_interval_s: how often the sweeper thread (``start``) evicts; default idle_timeout_s / 4.
     """
@@ -213,6 +225,7 @@ class SessionManager:
         idle_timeout_s: float = 300.0,
         step_workers: int = 0,
         reloc_phases: bool = True,
+        snapshot_secret: bytes | None = None,
         clock: Callable[[], float] = time.monotonic,
         sweep_interval_s: float | None = None,
     ):
@@ -225,6 +238,7 @@ class SessionManager:
         # successive relocalization phases per created route (Runtime.new_session's reloc_phase),
         # or phase 0 for all (the schedule of a route run alone)
         self._phases = itertools.count() if reloc_phases else itertools.repeat(0)
+        self._secret = snapshot_secret or None
         # called with (session id, the state the frame ran on, its outcome) after every frame, in
         # the thread that stepped it (e.g. service.foxglove_live); a listener's error is logged,
         # never the frame's
@@ -311,8 +325,9 @@ class SessionManager:
     ) -> SessionInfo:
         """A new session continuing the route a ``snapshot`` came from. Every check runs before the
         session exists: undecodable bytes (InvalidInputError), an unknown map (MapNotFoundError), a
-        snapshot from other weights or another map (IdentityMismatchError), a bad size or K."""
-        state = SessionState.from_bytes(data)
+        snapshot from other weights or another map (IdentityMismatchError), a bad size or K; with
+        a snapshot secret, bytes it did not sign for this owner (InvalidInputError)."""
+        state = SessionState.from_bytes(self._verify(data, owner))
         if state.map_id is not None:
             self._check_map(state.map_id)
         return self._add(self.runtime.check_state(state), options, owner)
@@ -351,7 +366,7 @@ class SessionManager:
         with s.cond:
             state = s.state
             s.last_used = self.clock()
-        return Snapshot(session_id, state.frame_index, state.last_timestamp_ns, state.to_bytes())
+        return Snapshot(session_id, state.frame_index, state.last_timestamp_ns, self._sign(state.to_bytes(), owner))
 
     def process(self, session_id: str, frame: QueryFrame, *, owner: str | None = None) -> FrameOutcome:
         """Run one frame in the session's order. InvalidInputError leaves the session unchanged;
@@ -393,6 +408,30 @@ class SessionManager:
         return counts
 
     # ---- internals ----------------------------------------------------------------------------
+
+    def _sign(self, data: bytes, owner: str | None) -> bytes:
+        """Snapshot bytes as handed out: with a secret, SIGNED_PREFIX + HMAC-SHA256(secret, owner,
+        bytes) + bytes, so that only this service's replicas accept them, and only for the API
+        key that made them; without one, the bytes as they are."""
+        if self._secret is None:
+            return data
+        return SIGNED_PREFIX + _tag(self._secret, owner, data) + data
+
+    def _verify(self, data: bytes, owner: str | None) -> bytes:
+        """The state bytes inside a snapshot ``_sign`` made, checked before anything is decoded."""
+        signed = data[: len(SIGNED_PREFIX)] == SIGNED_PREFIX
+        if self._secret is None:
+            if signed:
+                raise InvalidInputError("the snapshot is signed, and this server has no snapshot secret to check it")
+            return data
+        if not signed or len(data) < len(SIGNED_PREFIX) + TAG_BYTES:
+            raise InvalidInputError("the snapshot is not signed by this service (a snapshot secret is configured)")
+        tag, body = data[len(SIGNED_PREFIX) : len(SIGNED_PREFIX) + TAG_BYTES], data[len(SIGNED_PREFIX) + TAG_BYTES :]
+        if not hmac.compare_digest(tag, _tag(self._secret, owner, body)):
+            raise InvalidInputError(
+                "the snapshot's signature does not match: not made by this service for this API key"
+            )
+        return body
 
     def _check_map(self, map_id: str) -> None:
         if map_id not in self.runtime.maps:

@@ -256,6 +256,17 @@ def test_api_keys_from_a_file_join_the_others_and_are_never_printed(tmp_path):
             load_config(environ={"RIDE_API_KEYS_FILE": str(path)})
 
 
+def test_snapshot_secret_comes_from_a_file_of_at_least_32_bytes(tmp_path):
+    f = tmp_path / "secret"
+    f.write_text("x" * 40 + "\n")
+    cfg = load_config(environ={"RIDE_SNAPSHOT_SECRET_FILE": str(f)})
+    assert cfg.server.snapshot_secret == b"x" * 40 and "x" * 40 not in format_config(cfg)
+    assert load_config(environ={}).server.snapshot_secret is None
+    f.write_text("short")
+    with pytest.raises(ConfigError, match="RIDE_SNAPSHOT_SECRET_FILE.*holds 5 bytes; at least 32"):
+        load_config(environ={"RIDE_SNAPSHOT_SECRET_FILE": str(f)})
+
+
 def test_log_format_is_text_or_json():
     assert load_config(environ={}).server.log_format == "text"
     assert load_config(environ={"RIDE_LOG_FORMAT": "JSON"}).server.log_format == "json"

@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 from fastapi import FastAPI
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from http_helpers import new_session, post_frame, start_http
+from http_helpers import frame_parts, new_session, post_frame, start_http
 from opentelemetry.proto.collector.trace.v1.trace_service_pb2 import (
     ExportTraceServiceRequest,
     ExportTraceServiceResponse,
@@ -444,6 +444,28 @@ def test_http_trace_context_comes_back_and_is_the_frames_trace(runtime, seq, fra
     assert request[frame1.parent.span_id].parent is None
     failed = next(s for s in request.values() if s.attributes["url.path"] == "/boom")
     assert failed.status.status_code.name == "ERROR" and failed.attributes["http.response.status_code"] == 500
+
+
+def test_the_served_http_app_continues_the_trace_and_logs_each_request(runtime, seq, frames, spans, access):
+    """The real app (create_app, instrumented there): a frame posted with a traceparent answers
+    the same trace id, the frame's span belongs to it, and the request has its access line, as
+    does a 404 for an unknown session."""
+    m = SessionManager(runtime, max_sessions=2, reloc_phases=False).start()
+    server = start_http(m)
+    try:
+        with httpx.Client(base_url=server.url, timeout=60) as c:
+            sid = new_session(c, seq)
+            header, trace_id, _ = _traceparent()
+            r = c.post(f"/v1/sessions/{sid}/frames", files=frame_parts(frames[0]), headers={"traceparent": header})
+            assert r.status_code == 200 and r.headers["traceparent"].split("-")[1] == trace_id
+            assert c.get("/v1/sessions/nope").status_code == 404
+        frame_spans = [sp for sp in spans.get_finished_spans() if sp.name == "ride.frame"]
+        assert [_trace_id(sp) for sp in frame_spans] == [trace_id]
+        assert access.wait_for(path=f"/v1/sessions/{sid}/frames").status == 200
+        assert access.wait_for(path="/v1/sessions/nope").status == 404
+    finally:
+        server.stop()
+        m.stop()
 
 
 def test_without_a_tracer_provider_the_client_context_passes_through(runtime, seq, frames, access):

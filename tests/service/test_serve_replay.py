@@ -123,8 +123,9 @@ def test_repeated_signals_during_shutdown_change_nothing(seq):
     try:
         assert "health SERVING" in proc.stdout.readline()
         proc.send_signal(signal.SIGTERM)
-        while "draining" not in proc.stdout.readline():
-            pass
+        for line in proc.stdout:  # up to the drain (EOF: it exited without draining)
+            if "draining" in line:
+                break
         for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGTERM):
             proc.send_signal(sig)
         out, err = proc.communicate(timeout=60)

@@ -372,3 +372,32 @@ def test_errors_quote_client_input_truncated(runtime, seq):
     with pytest.raises(MapNotFoundError) as e:
         m.create("m" * 9000, cam.K, cam.width, cam.height)
     assert len(str(e.value)) < 200 and "(9002 characters)" in str(e.value)
+
+
+def test_snapshots_are_signed_for_their_key_with_a_secret(runtime, seq, frames, reference, same):
+    """With a snapshot secret, a snapshot carries an HMAC over its owner and bytes: another
+    replica with the same secret resumes it for the same key and continues identically; another
+    key, another secret, a flipped byte or unsigned bytes are refused before a session exists."""
+    secret = b"s" * 40
+    a = SessionManager(runtime, snapshot_secret=secret, reloc_phases=False)
+    b = SessionManager(runtime, snapshot_secret=secret, reloc_phases=False)
+    sid = _create(a, seq, owner="key-a")
+    for f in frames[:2]:
+        a.process(sid, f, owner="key-a")
+    data = a.snapshot(sid, owner="key-a").state
+    plain = SessionState.from_bytes(data[len(b"RIDE-SNAPSHOT-HMAC-SHA256\n") + 32 :]).to_bytes()
+    flipped = bytearray(data)
+    flipped[-100] ^= 1
+    for bad, m, owner, match in (
+        (data, b, "key-b", "does not match"),
+        (data, SessionManager(runtime, snapshot_secret=b"t" * 40), "key-a", "does not match"),
+        (bytes(flipped), b, "key-a", "does not match"),
+        (plain, b, "key-a", "not signed by this service"),
+        (data, SessionManager(runtime), "key-a", "no snapshot secret"),
+    ):
+        with pytest.raises(InvalidInputError, match=match):
+            m.resume_from_bytes(bad, owner=owner)
+        assert len(m) == 0
+    sid_b = b.resume_from_bytes(data, owner="key-a").session_id
+    for f, ref in zip(frames[2:4], reference[2:4]):
+        same(b.process(sid_b, f, owner="key-a").result, ref)
