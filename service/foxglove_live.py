@@ -28,6 +28,7 @@ import numpy as np
 from foxglove import messages as fm
 from foxglove.channels import CameraCalibrationChannel, PointCloudChannel, PoseInFrameChannel, RawImageChannel
 
+from ride.geometry import unproject
 from ride.robot.conventions import camera_pose
 from ride.runtime.pipeline import SessionState
 from service.sessions import FrameOutcome
@@ -126,10 +127,8 @@ class FoxgloveLive:
 
 def _anchor_cloud(r, K: np.ndarray, stamp) -> fm.PointCloud:
     """The frame's anchors back-projected into the camera frame (x y z float32, reliability)."""
-    uv, z = r.anchors_uv.astype(np.float64), r.anchors_z.astype(np.float64)
-    x = (uv[:, 0] - K[0, 2]) / K[0, 0] * z
-    y = (uv[:, 1] - K[1, 2]) / K[1, 1] * z
-    pts = np.stack([x, y, z, r.anchors_reliability.astype(np.float64)], 1).astype("<f4")
+    p_c = unproject(K, r.anchors_uv.astype(np.float64), r.anchors_z.astype(np.float64))
+    pts = np.column_stack([p_c, r.anchors_reliability.astype(np.float64)]).astype("<f4")
     f32 = fm.PackedElementFieldNumericType.Float32
     fields = [
         fm.PackedElementField(name=n, offset=4 * i, type=f32) for i, n in enumerate(("x", "y", "z", "reliability"))

@@ -198,13 +198,15 @@ def replay_main(argv: list[str]) -> int:
                 storage=a.storage,
             )
             cfg = config_from_args(a)
-            runtime = cfg.pipeline.build_runtime({"map": read_ply(a.map)})
+            gmap = read_ply(a.map)
+            runtime = cfg.pipeline.build_runtime({"map": gmap})
             if a.out:
                 sinks.append(RosResultWriter(a.out, log.camera, wcfg, map_id=Path(a.map).name))
             if a.tum:
                 sinks.append(_TumSink(TumTrajectoryWriter(a.tum)))
             if a.rerun:
                 sinks.append(RerunWriter(a.rerun, log.camera))
+                sinks[-1].log_map(gmap)
             if a.foxglove_layout:
                 write_foxglove_layout(a.foxglove_layout, wcfg)
             frames = list(range(len(log)))[: a.frames] if a.frames else None

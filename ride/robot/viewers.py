@@ -21,6 +21,7 @@ import numpy as np
 
 from ride.data.sequence import Camera
 from ride.geometry import invert_pose, unproject
+from ride.render.gaussians import GaussianMap
 from ride.robot.writer import WriterConfig
 
 
@@ -105,6 +106,13 @@ class RerunWriter:
             ),
             static=True,
         )
+
+    def log_map(self, gmap: GaussianMap, max_points: int = 200_000) -> None:
+        """The map's Gaussian centres in their base colour, static under ``world/map`` (at most
+        ``max_points``, an even subsample of a larger map)."""
+        step = max(1, -(-len(gmap) // max_points))
+        colors = (255 * gmap.rgb_dc[::step]).astype(np.uint8)
+        self.rec.log("world/map", self._rr.Points3D(gmap.means[::step], colors=colors, radii=0.004), static=True)
 
     def __enter__(self) -> RerunWriter:
         return self

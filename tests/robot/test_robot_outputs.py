@@ -68,6 +68,7 @@ def replayed(world):
             RerunWriter(out["rrd"], log.camera),
             collect,
         ]
+        sinks[3].log_map(runtime.maps["room"], max_points=5000)
         report = replay_log(runtime, log, map_id="room", sinks=sinks)
         for s in sinks[:4]:
             s.close()
@@ -224,6 +225,7 @@ def test_rrd_loads_in_rerun(replayed):
     for e in ("/world/camera", "/world/camera/image/rgb", "/world/camera/image/depth", "/world/camera/anchors"):
         assert rows.get(e) == N, (e, rows)
     assert rows.get("/world/camera/image") == 1  # the pinhole, static
+    assert rows.get("/world/map") == 1  # the map's points, static
 
 
 def test_foxglove_layout_names_the_written_topics(replayed):
@@ -240,8 +242,9 @@ def test_replay_command(world, tmp_path, capsys):
     args = [str(log_path), "--map", str(Path(seq.root) / "map.ply"), "--pose", "tf", "--prior", "map", "--quiet"]
     args += ["--gt-pose", "/ground_truth/pose", "--gt-camera-axes", "optical", "--frames", "2"]
     args += ["--out", str(tmp_path / "r.mcap"), "--tum", str(tmp_path / "t.txt"), "--json", str(tmp_path / "r.json")]
-    args += ["--foxglove-layout", str(tmp_path / "layout.json")]
+    args += ["--foxglove-layout", str(tmp_path / "layout.json"), "--rerun", str(tmp_path / "r.rrd")]
     assert replay_main(args) == 0
+    assert (tmp_path / "r.rrd").stat().st_size > 10_000  # frames and the map's points
     rec = json.loads((tmp_path / "r.json").read_text())
     assert rec["frames"] == 2 and len(_messages(tmp_path / "r.mcap")["/ride/depth"]) == 2
     assert len((tmp_path / "t.txt").read_text().splitlines()) == 2 + 2
