@@ -16,7 +16,6 @@ concurrent output is checked byte for byte against the serial one.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import threading
 import time
@@ -28,6 +27,7 @@ import numpy as np
 from ride.data.sequence import Sequence
 from ride.flow import optical
 from ride.geometry import scale_intrinsics
+from ride.records import write_json
 from ride.render import renderer
 from ride.render.ply import read_ply
 
@@ -140,8 +140,7 @@ def main() -> int:
         res["flow"] = measure(f"compute_flow {size[0]}x{size[1]}", jobs, a.repeats)
     print(f"threading layer {res['threading_layer']}, {res['numba_threads']} numba threads, {res['cpus']} usable CPUs")
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump(res, f, indent=2)
+        write_json(res, a.json)
     return 0
 
 

@@ -8,7 +8,6 @@ frames, how far each output is from the exact one, and the network's own time an
 """
 
 import argparse
-import json
 import time
 
 import numpy as np
@@ -17,7 +16,7 @@ import onnxruntime as ort
 from ride.data.sequence import Sequence
 from ride.prior import make_prior
 from ride.prior.onnx_prior import QDQ_MODES, OnnxPriorConfig
-from ride.records import environment
+from ride.records import environment, write_json
 
 MODEL = "../shared/models/fastdepth/fastdepth_224.onnx"
 
@@ -86,8 +85,7 @@ def main() -> int:
             )
         )
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump(out, f, indent=1)
+        write_json(out, a.json)
     return 0
 
 

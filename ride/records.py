@@ -26,11 +26,12 @@ def environment() -> dict:
         )
     except (OSError, subprocess.TimeoutExpired):
         sha = None
+    cpu = _cpuinfo()
     return {
         "machine": platform.machine(),
         "processor": platform.processor(),
-        "cpu_model": _cpu_model(),
-        "cpu_isa": _cpu_isa(),
+        "cpu_model": cpu.get("model name"),
+        "cpu_isa": sorted(f for f in _ISA_FLAGS if f in cpu.get("flags", "").split()),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "numpy": np.__version__,
@@ -55,14 +56,7 @@ def _cpuinfo() -> dict[str, str]:
     return out
 
 
-def _cpu_model() -> str | None:
-    return _cpuinfo().get("model name")
-
-
-def _cpu_isa() -> list[str]:
-    """The vector extensions that decide kernel speed and int8 exactness (AVX2, AVX-512, VNNI)."""
-    flags = set(_cpuinfo().get("flags", "").split())
-    return sorted(f for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8") if f in flags)
+_ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8")  # what decides kernel speed and int8 exactness
 
 
 def rss_bytes() -> int:

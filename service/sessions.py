@@ -316,8 +316,15 @@ class SessionManager:
         optionally, lens distortion (``Runtime.new_session``: frames undistorted, results in the
         rectified camera)."""
         self._check_map(map_id)
-        lens = {"distortion_model": distortion_model, "distortion": distortion} if distortion is not None else {}
-        state = self.runtime.new_session(map_id, K, width, height, reloc_phase=next(self._phases), **lens)
+        state = self.runtime.new_session(
+            map_id,
+            K,
+            width,
+            height,
+            reloc_phase=next(self._phases),
+            distortion_model=distortion_model,
+            distortion=distortion,
+        )
         return self._add(state, options, owner)
 
     def resume_from_bytes(

@@ -19,6 +19,7 @@ from ride.calibrate.calibrator import CalibratorStateArrays
 from ride.errors import InvalidInputError
 from ride.prior.base import PriorState
 from ride.reloc.anchors import Anchors
+from ride.robot.camera import CameraModel
 from ride.runtime.identity import StateIdentity
 from ride.validation import validate_frame_size, validate_timestamp_ns
 
@@ -218,8 +219,6 @@ def _load_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, limit: int) -> np.n
 
 def _distortion(arrays: dict, header: dict) -> dict:
     """The lens distortion fields of a snapshot, checked as CameraInfo's (ride.robot.camera)."""
-    from ride.robot.camera import CameraModel
-
     model, D = header.get("distortion_model", ""), arrays.get("distortion")
     if not isinstance(model, str) or len(model) > 32:
         raise InvalidInputError(f"session state header has invalid distortion_model={str(model)[:40]!r}")
