@@ -9,8 +9,13 @@ With API keys and TLS: ``RideClient(address, api_key="...", root_certificates=pe
 (``root_certificates`` = the PEM of the CA or self-signed certificate to trust; ``tls=True``
 alone trusts the system's roots).
 
-Failures raise ``RemoteError`` with the gRPC status name and, for RESOURCE_EXHAUSTED, the
-server's ``retry_after_ms`` hint.
+Failures raise ``RemoteError`` (a ``ride_client.RemoteError`` and a ``RideError``) with the gRPC
+status name and the server's ``retry_after_ms`` hint where it gave one (RESOURCE_EXHAUSTED,
+UNAVAILABLE).
+
+This client speaks RIDE's own types (QueryFrame, SessionInfo, RemoteResult) to one address. The
+thin client ``ride_client`` (clients/python: only grpcio, protobuf, numpy) has the route that rides
+through replica failures, ``ride_client.RideClient.stream_route``; ``ride replay`` uses it.
 """
 
 from __future__ import annotations
@@ -22,9 +27,10 @@ import numpy as np
 
 from ride.errors import RideError
 from ride.runtime.pipeline import QueryFrame
-from service._gen import ride_pb2 as pb
-from service._gen import ride_pb2_grpc as pb_grpc
-from service.auth import API_KEY_HEADER
+from ride_client import errors as client_errors
+from ride_client._gen import ride_pb2 as pb
+from ride_client._gen import ride_pb2_grpc as pb_grpc
+from ride_client.client import auth_metadata
 from service.sessions import MapInfo, SessionInfo, SessionOptions, Snapshot
 from service.wire import (
     RemoteResult,
@@ -40,20 +46,13 @@ from service.wire import (
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
 
 
-class RemoteError(RideError):
-    """A call the server answered with a non-OK status."""
-
-    def __init__(self, code: str, details: str, retry_after_ms: int | None = None):
-        super().__init__(f"{code}: {details}" + (f" (retry after {retry_after_ms} ms)" if retry_after_ms else ""))
-        self.code = code  # grpc.StatusCode name, e.g. "RESOURCE_EXHAUSTED"
-        self.details = details
-        self.retry_after_ms = retry_after_ms
+class RemoteError(client_errors.RemoteError, RideError):
+    """A call the server answered with a non-OK status: ``code`` (grpc.StatusCode name, e.g.
+    "RESOURCE_EXHAUSTED"), ``details``, ``retry_after_ms`` (None when the server gave no hint)."""
 
 
 def _remote_error(e: grpc.RpcError) -> RemoteError:
-    trailing = dict(e.trailing_metadata() or ())
-    retry = trailing.get("retry-after-ms")
-    return RemoteError(e.code().name, e.details() or "", None if retry is None else int(retry))
+    return client_errors.remote_error(e, RemoteError)
 
 
 class RideClient:
@@ -86,7 +85,7 @@ class RideClient:
             self.channel = grpc.insecure_channel(address, options=options)
         self.stub = pb_grpc.RideStub(self.channel)
         self.timeout_s = timeout_s
-        self.metadata = ((API_KEY_HEADER, api_key),) if api_key else None
+        self.metadata = auth_metadata(api_key) or None
 
     def close(self) -> None:
         self.channel.close()

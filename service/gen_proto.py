@@ -1,10 +1,10 @@
-"""Generate ``service/_gen`` from ``proto/ride/v1/*.proto`` with ``python -m grpc_tools.protoc``.
+"""Generate ``clients/python/ride_client/_gen`` from ``proto/ride/v1/*.proto`` with ``python -m grpc_tools.protoc``.
 
     python -m service.gen_proto           # regenerate the committed files
     python -m service.gen_proto --check   # regenerate into a temp dir; exit 1 if they differ
 
 protoc names the generated modules after the proto path (``ride/v1/ride_pb2.py``), which would
-shadow the ``ride`` package; the modules are flattened into ``service/_gen/`` and the one
+shadow the ``ride`` package; the modules are flattened into ``clients/python/ride_client/_gen/`` and the one
 cross-module import of the gRPC stubs is rewritten to a relative import. The output depends on
 the grpcio-tools version, which the ``test`` extra pins.
 """
@@ -21,7 +21,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 PROTO_ROOT = REPO / "proto"
 PROTOS = ("ride/v1/ride.proto",)
-GEN_DIR = REPO / "service" / "_gen"
+GEN_DIR = REPO / "clients" / "python" / "ride_client" / "_gen"
 INIT = '"""Generated from proto/ by service/gen_proto.py; do not edit."""\n'
 
 
@@ -58,7 +58,7 @@ def generate(out_dir: Path) -> list[str]:
 
 
 def check() -> list[str]:
-    """Files of ``service/_gen`` that differ from a fresh generation (empty when up to date)."""
+    """Files of ``clients/python/ride_client/_gen`` that differ from a fresh generation (empty when up to date)."""
     with tempfile.TemporaryDirectory() as tmp:
         names = generate(Path(tmp))
         stale = [
@@ -72,12 +72,16 @@ def check() -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--check", action="store_true", help="fail if service/_gen differs from a fresh generation")
+    p.add_argument(
+        "--check", action="store_true", help="fail if clients/python/ride_client/_gen differs from a fresh generation"
+    )
     a = p.parse_args(argv)
     if a.check:
         stale = check()
         if stale:
-            sys.stderr.write(f"service/_gen is stale ({', '.join(stale)}); run python -m service.gen_proto\n")
+            sys.stderr.write(
+                f"clients/python/ride_client/_gen is stale ({', '.join(stale)}); run python -m service.gen_proto\n"
+            )
             return 1
         return 0
     generate(GEN_DIR)

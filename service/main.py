@@ -2,17 +2,20 @@
 
 ride serve --map room=map.ply --grpc-port 50051 [--config ride.toml] [--set server.max_sessions=8]
 ride replay SEQ --server localhost:50051 --map room --every 2 --json out/replay.json
+ride replay SEQ --server replica-a:50051,replica-b:50051 --map room   # rides through a replica failure
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import signal
 import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 from tqdm import tqdm
@@ -23,9 +26,10 @@ from ride.errors import ConfigError, RideError
 from ride.eval.reloc_eval import perturb_pose
 from ride.eval.route import frame_record, summarise
 from ride.records import environment, write_json
+from ride.reloc import RelocStatus
 from ride.runtime.pipeline import QueryFrame, Runtime
-from service.client import RideClient
-from service.codec import DepthEncoding
+from ride_client import Frame, NewSession, ProtocolError, RemoteError, RideClient
+from service.codec import DepthEncoding, encode_image
 from service.grpc_server import serve
 from service.logs import TEXT_FORMAT, configure_logging
 from service.sessions import FramePolicy, SessionOptions
@@ -140,9 +144,9 @@ def serve_main(argv: list[str]) -> int:
         # second SIGTERM from an impatient supervisor must not cut the graceful stop short)
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        server.stop(grace_s=5.0)  # health NOT_SERVING, then the sessions drain (RideServer.stop)
         if http is not None:
             http.stop()
-        server.stop(grace_s=5.0)
         if tracer_provider is not None:
             tracer_provider.shutdown()  # exports the spans still batched
     return 0
@@ -151,18 +155,28 @@ def serve_main(argv: list[str]) -> int:
 def _replay_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ride replay", description="stream a TUM sequence through a server and score it")
     p.add_argument("seq", help="sequence folder (TUM layout with groundtruth and depth)")
-    p.add_argument("--server", required=True, help="HOST:PORT")
+    p.add_argument(
+        "--server",
+        required=True,
+        help="HOST:PORT, or several comma-separated (replicas: the route resumes on the next when one fails)",
+    )
     p.add_argument("--map", required=True, help="map name on the server")
     p.add_argument("--every", type=int, default=1)
     p.add_argument("--frames", type=int, default=None, help="at most this many frames")
     p.add_argument("--seed", type=int, default=0, help="coarse-pose noise seed (per frame: [seed, i])")
     p.add_argument("--noise-t", type=float, default=0.05, help="coarse-pose translation error, m")
     p.add_argument("--noise-r", type=float, default=2.0, help="coarse-pose rotation error, degrees")
-    p.add_argument("--policy", choices=[x.value for x in FramePolicy], default=FramePolicy.PROCESS_ALL.value)
+    p.add_argument(
+        "--policy",
+        choices=[x.value for x in FramePolicy],
+        default=FramePolicy.PROCESS_ALL.value,
+        help="PROCESS_ALL (default) rides through failovers; DROP_STALE streams once, without failover",
+    )
     p.add_argument("--depth-encoding", choices=[x.value for x in DepthEncoding], default=DepthEncoding.FLOAT32_M.value)
     p.add_argument("--image-format", choices=["raw", "png", "jpeg"], default="raw")
     p.add_argument("--api-key", default=None, help="sent as x-api-key")
     p.add_argument("--tls-ca", default=None, help="PEM file of the server's CA / self-signed cert: use TLS")
+    p.add_argument("--result-timeout", type=float, default=30.0, help="s without an answer before failing over")
     p.add_argument("--json", default=None)
     p.add_argument("--quiet", action="store_true")
     return p
@@ -183,6 +197,12 @@ def coarse_frames(
         yield QueryFrame(seq.load_rgb(i), T, int(round(seq[i].timestamp * 1e9)))
 
 
+def _scored(res) -> SimpleNamespace:
+    """A ride_client Result as ``frame_record`` reads it (status as RelocStatus)."""
+    fields = {f.name: getattr(res, f.name) for f in dataclasses.fields(res)}
+    return SimpleNamespace(**(fields | {"status": RelocStatus(res.status)}))
+
+
 def replay(
     client: RideClient,
     seq: Sequence,
@@ -196,44 +216,88 @@ def replay(
     image_format: str = "raw",
     progress: bool = False,
 ) -> dict:
-    """Stream ``frames`` of ``seq`` through one server session; per-frame records as
-    ``run_route`` writes them, their summary and the client-side round-trip latency."""
+    """Stream ``frames`` of ``seq`` through one server session with ``client`` (a
+    ``ride_client.RideClient``). Under PROCESS_ALL the route rides through failovers (each
+    frame's result once, resumed on the next endpoint when a replica fails); under DROP_STALE
+    it is one plain stream. Returns per-frame records as ``run_route`` writes them, their
+    summary, the client-side round-trip latency (from a frame's first send), the frame counts
+    (``frames``: sent, results, lost = sent without a result, resends), ``failovers``, per result
+    ``{index, frame, timestamp_ns, depth_sha256}`` and ``error`` when the route ended early."""
     cam = seq.camera
-    info = client.create_session(map_id, cam.K, cam.width, cam.height, options=options)
+    spec = NewSession(
+        map_id,
+        cam.K,
+        cam.width,
+        cam.height,
+        depth_encoding=options.depth_encoding.value,
+        frame_policy=options.frame_policy.value,
+    )
     by_ts = {int(round(seq[i].timestamp * 1e9)): i for i in frames}
-    records, sent_at, latency_ms, dropped = [], {}, [], 0
+    records, results, sent_at, latency_ms, dropped = [], [], {}, [], 0
 
-    def timed() -> Iterator[QueryFrame]:
+    def timed() -> Iterator[Frame]:
         for f in coarse_frames(seq, frames, seed=seed, noise_t_m=noise_t_m, noise_r_deg=noise_r_deg):
             sent_at[f.timestamp_ns] = time.perf_counter()
-            yield f
+            image = f.image if image_format == "raw" else encode_image(f.image, image_format)
+            yield Frame(image, f.T_cw_coarse, f.timestamp_ns)
 
+    route = None
+    if options.frame_policy is FramePolicy.PROCESS_ALL:
+        route = client.stream_route(spec, timed())
+        session_id, stream = route.session_id, iter(route)
+    else:
+        session_id = client.create_session(spec).session_id
+        stream = client.stream_frames(session_id, timed())
+    error = None
     try:
-        results = client.stream_frames(info.session_id, timed(), image_format=image_format)
-        for res in tqdm(results, total=len(frames), desc="replay", disable=not progress):
+        for res in tqdm(stream, total=len(frames), desc="replay", disable=not progress):
             latency_ms.append((time.perf_counter() - sent_at[res.timestamp_ns]) * 1e3)
             i = by_ts[res.timestamp_ns]
             dropped += res.dropped_before
-            records.append(frame_record(i, res, seq[i].T_cw, seq.load_depth(i)))
+            records.append(frame_record(i, _scored(res), seq[i].T_cw, seq.load_depth(i)))
+            results.append(
+                {"index": res.index, "frame": i, "timestamp_ns": res.timestamp_ns, "depth_sha256": res.depth_sha256}
+            )
+    except (RemoteError, ProtocolError) as e:  # failover gave up: report what arrived
+        error = str(e)
     finally:
-        client.close_session(info.session_id)
+        try:
+            client.close_session(session_id)
+        except RemoteError:
+            pass  # the session is gone with its replica, or idles out
+    sent = len(sent_at)
     lat = np.asarray(latency_ms)
     return {
-        "session_id": info.session_id,
+        "session_id": session_id,
+        "endpoints": list(client.endpoints),
         "frames_sent": len(frames),
         "frames_dropped": dropped,
+        "frames": {
+            "sent": sent,
+            "results": len(results),
+            "lost": sent - len(results),  # under DROP_STALE the dropped frames count here too
+            "resends": route.resends if route else 0,
+            "messages": route.frames_sent if route else sent,
+        },
+        "failovers": route.failovers if route else 0,
+        "error": error,
         "summary": summarise(records),
         "latency_ms": {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95))} if lat.size else {},
         "records": records,
+        "results": results,
     }
 
 
 def format_replay(res: dict) -> str:
-    s = res["summary"]
+    s, n = res["summary"], res["frames"]
     lines = [
         f"replayed {s['frames']} of {res['frames_sent']} frames ({res['frames_dropped']} dropped), "
-        f"reloc success {100 * s['reloc_success']:.0f} %"
+        f"reloc success {100 * s['reloc_success']:.0f} %",
+        f"frames: {n['sent']} sent, {n['results']} results, {n['lost']} lost; "
+        f"{res['failovers']} failovers ({n['resends']} re-sent)",
     ]
+    if res.get("error"):
+        lines.append(f"stopped early: {res['error']}")
     if s["t_err_cm_median"] is not None:
         lines.append(f"pose error median: {s['t_err_cm_median']:.2f} cm, {s['r_err_deg_median']:.3f}°")
     if s["abs_rel"] is not None:
@@ -282,7 +346,12 @@ def replay_main(argv: list[str]) -> int:
         frames = list(range(0, len(seq), a.every))[: a.frames]
         options = SessionOptions(FramePolicy(a.policy), DepthEncoding(a.depth_encoding))
         roots = Path(a.tls_ca).read_bytes() if a.tls_ca else None
-        with RideClient(a.server, api_key=a.api_key, root_certificates=roots) as client:
+        endpoints = [e.strip() for e in a.server.split(",") if e.strip()]
+        if not endpoints:
+            raise ConfigError(f"--server names no HOST:PORT: {a.server!r}")
+        with RideClient(
+            endpoints, api_key=a.api_key, root_certificates=roots, result_timeout_s=a.result_timeout
+        ) as client:
             res = replay(
                 client,
                 seq,
@@ -295,10 +364,10 @@ def replay_main(argv: list[str]) -> int:
                 image_format=a.image_format,
                 progress=not a.quiet,
             )
-    except (RideError, OSError) as e:
+    except (RideError, RemoteError, OSError) as e:
         print(f"ride replay: error: {e}", file=sys.stderr)
         return 2
     print(format_replay(res))
     if a.json:
         write_json({"seq": a.seq, "server": a.server, "map": a.map, "environment": environment(), **res}, a.json)
-    return 0
+    return 1 if res["error"] else 0

@@ -1,4 +1,4 @@
-"""Protobuf messages (``service/_gen``) ↔ RIDE values, for the gRPC server and the client.
+"""Protobuf messages (``clients/python/ride_client/_gen``) ↔ RIDE values, for the gRPC server and the client.
 Decoding of untrusted fields goes through ``service.codec`` (InvalidInputError naming the field)."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from ride.reloc.pnp import PoseQuality
 from ride.robot.conventions import camera_pose
 from ride.runtime.identity import CalibratorIdentity, MapIdentity, MatcherIdentity, PriorIdentity, ServedIdentity
 from ride.runtime.pipeline import QueryFrame
-from service._gen import ride_pb2 as pb
+from ride_client._gen import ride_pb2 as pb
 from service.codec import (
     DepthEncoding,
     decode_depth,
@@ -89,6 +89,8 @@ def info_to_proto(i: SessionInfo) -> pb.SessionInfo:
         idle_s=i.idle_s,
         idle_timeout_s=i.idle_timeout_s,
         state_bytes=i.state_bytes,
+        replica=i.replica,
+        durable_frames=i.durable_frames,
     )
 
 
@@ -112,6 +114,8 @@ def info_from_proto(m: pb.SessionInfo) -> SessionInfo:
         m.state_bytes,
         model if D is not None else "",
         () if D is None else tuple(map(float, D)),
+        m.replica,
+        m.durable_frames,
     )
 
 
@@ -203,6 +207,8 @@ def outcome_to_proto(o: FrameOutcome) -> pb.FrameResult:
         pose_source=r.pose_source,
         cpu_ms=r.cpu_ms,
         rectified=r.rectified,
+        durable_frames=o.durable_frames,
+        replayed=o.replayed,
     )
     position, orientation = camera_pose(r.T_cw)
     msg.camera_pose.CopyFrom(pb.CameraPose(position=position, orientation_xyzw=orientation))

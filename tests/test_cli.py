@@ -375,7 +375,7 @@ def test_help_lists_every_command_and_version_prints(capsys):
 
     for name, path in (("calibrator", "calibrator/calibrator.onnx"), ("matcher", "xfeat/xfeat_backbone.onnx")):
         assert re.search(rf"^{name} +\S+ +sha256 {file_sha256(ARTIFACTS / path)[:12]}$", out, re.M), out
-    from service._gen import ride_pb2
+    from ride_client._gen import ride_pb2
 
     assert re.search(rf"^api +{re.escape(ride_pb2.DESCRIPTOR.package)} ", out, re.M), out  # the proto's own package
     assert f"format v{STATE_VERSION}" in out

@@ -83,7 +83,7 @@ def test_missing_or_wrong_key_is_unauthenticated_on_every_rpc(keyed_server, seq,
 def test_a_key_as_authorization_bearer_is_the_same_owner(keyed_server, seq):
     """``authorization: Bearer KEY`` (what gateways and most clients send) works like
     ``x-api-key`` and names the same owner; a wrong bearer token or another scheme does not."""
-    from service._gen import ride_pb2, ride_pb2_grpc
+    from ride_client._gen import ride_pb2, ride_pb2_grpc
 
     addr = f"127.0.0.1:{keyed_server.port}"
     with RideClient(addr, api_key=KEY_A) as a:

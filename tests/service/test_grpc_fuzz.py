@@ -18,7 +18,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from ride.errors import InvalidInputError
-from service._gen import ride_pb2 as pb
+from ride_client._gen import ride_pb2 as pb
 from service.client import RideClient
 from service.codec import MAX_FRAME_SIDE_PX, decode_image, encode_image, image_header_size
 from service.grpc_server import ServerSettings, serve

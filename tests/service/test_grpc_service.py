@@ -18,8 +18,8 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 
+from ride_client._gen import ride_pb2 as pb
 from service import gen_proto
-from service._gen import ride_pb2 as pb
 from service.client import RemoteError, RideClient
 from service.codec import DepthEncoding, encode_image
 from service.grpc_server import ServerSettings, serve

@@ -13,8 +13,8 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from ride.config import UNARY_RESERVE
-from service._gen import ride_pb2 as pb
-from service._gen.ride_pb2_grpc import RideStub as pb_stub
+from ride_client._gen import ride_pb2 as pb
+from ride_client._gen.ride_pb2_grpc import RideStub as pb_stub
 from service.client import RideClient
 from service.grpc_server import ServerSettings, serve
 from service.wire import camera_from_K, frame_to_proto

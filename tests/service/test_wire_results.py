@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from service._gen import ride_pb2 as pb
+from ride_client._gen import ride_pb2 as pb
 from service.http_models import FrameResultOut, result_json
 from service.sessions import FrameOutcome, SessionOptions
 from service.wire import outcome_to_proto, result_from_proto

@@ -94,7 +94,7 @@ class CreateSessionRequest(_message.Message):
     def __init__(self, map_id: _Optional[str] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., options: _Optional[_Union[SessionOptions, _Mapping]] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
-    __slots__ = ("session_id", "map_id", "camera", "options", "status", "frames_processed", "frames_dropped", "last_timestamp_ns", "queued_frames", "idle_s", "idle_timeout_s", "state_bytes")
+    __slots__ = ("session_id", "map_id", "camera", "options", "status", "frames_processed", "frames_dropped", "last_timestamp_ns", "queued_frames", "idle_s", "idle_timeout_s", "state_bytes", "replica", "durable_frames")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     MAP_ID_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
@@ -107,6 +107,8 @@ class SessionInfo(_message.Message):
     IDLE_S_FIELD_NUMBER: _ClassVar[int]
     IDLE_TIMEOUT_S_FIELD_NUMBER: _ClassVar[int]
     STATE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    REPLICA_FIELD_NUMBER: _ClassVar[int]
+    DURABLE_FRAMES_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     map_id: str
     camera: CameraIntrinsics
@@ -119,7 +121,9 @@ class SessionInfo(_message.Message):
     idle_s: float
     idle_timeout_s: float
     state_bytes: int
-    def __init__(self, session_id: _Optional[str] = ..., map_id: _Optional[str] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., options: _Optional[_Union[SessionOptions, _Mapping]] = ..., status: _Optional[_Union[SessionStatus, str]] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., last_timestamp_ns: _Optional[int] = ..., queued_frames: _Optional[int] = ..., idle_s: _Optional[float] = ..., idle_timeout_s: _Optional[float] = ..., state_bytes: _Optional[int] = ...) -> None: ...
+    replica: str
+    durable_frames: int
+    def __init__(self, session_id: _Optional[str] = ..., map_id: _Optional[str] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., options: _Optional[_Union[SessionOptions, _Mapping]] = ..., status: _Optional[_Union[SessionStatus, str]] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., last_timestamp_ns: _Optional[int] = ..., queued_frames: _Optional[int] = ..., idle_s: _Optional[float] = ..., idle_timeout_s: _Optional[float] = ..., state_bytes: _Optional[int] = ..., replica: _Optional[str] = ..., durable_frames: _Optional[int] = ...) -> None: ...
 
 class RawImage(_message.Message):
     __slots__ = ("rgb", "width", "height")
@@ -168,7 +172,7 @@ class PoseQuality(_message.Message):
     def __init__(self, n_matches: _Optional[int] = ..., n_inliers: _Optional[int] = ..., inlier_ratio: _Optional[float] = ..., reproj_err_px_mean: _Optional[float] = ..., covariance: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class FrameResult(_message.Message):
-    __slots__ = ("index", "timestamp_ns", "T_cw", "status", "message", "quality", "anchors_u", "anchors_v", "anchors_z", "anchors_reliability", "depth_encoding", "depth", "valid_mask", "width", "height", "alpha_global", "scale_initialised", "alpha_obs", "flow_used", "timings_ms", "dropped_before", "relocalized", "pose_source", "cpu_ms", "camera_pose", "rectified")
+    __slots__ = ("index", "timestamp_ns", "T_cw", "status", "message", "quality", "anchors_u", "anchors_v", "anchors_z", "anchors_reliability", "depth_encoding", "depth", "valid_mask", "width", "height", "alpha_global", "scale_initialised", "alpha_obs", "flow_used", "timings_ms", "dropped_before", "relocalized", "pose_source", "cpu_ms", "camera_pose", "rectified", "durable_frames", "replayed")
     class TimingsMsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -209,6 +213,8 @@ class FrameResult(_message.Message):
     CPU_MS_FIELD_NUMBER: _ClassVar[int]
     CAMERA_POSE_FIELD_NUMBER: _ClassVar[int]
     RECTIFIED_FIELD_NUMBER: _ClassVar[int]
+    DURABLE_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    REPLAYED_FIELD_NUMBER: _ClassVar[int]
     index: int
     timestamp_ns: int
     T_cw: _containers.RepeatedScalarFieldContainer[float]
@@ -235,7 +241,9 @@ class FrameResult(_message.Message):
     cpu_ms: _containers.ScalarMap[str, float]
     camera_pose: CameraPose
     rectified: bool
-    def __init__(self, index: _Optional[int] = ..., timestamp_ns: _Optional[int] = ..., T_cw: _Optional[_Iterable[float]] = ..., status: _Optional[_Union[FrameStatus, str]] = ..., message: _Optional[str] = ..., quality: _Optional[_Union[PoseQuality, _Mapping]] = ..., anchors_u: _Optional[_Iterable[float]] = ..., anchors_v: _Optional[_Iterable[float]] = ..., anchors_z: _Optional[_Iterable[float]] = ..., anchors_reliability: _Optional[_Iterable[float]] = ..., depth_encoding: _Optional[_Union[DepthEncoding, str]] = ..., depth: _Optional[bytes] = ..., valid_mask: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., alpha_global: _Optional[float] = ..., scale_initialised: _Optional[bool] = ..., alpha_obs: _Optional[float] = ..., flow_used: _Optional[bool] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., dropped_before: _Optional[int] = ..., relocalized: _Optional[bool] = ..., pose_source: _Optional[str] = ..., cpu_ms: _Optional[_Mapping[str, float]] = ..., camera_pose: _Optional[_Union[CameraPose, _Mapping]] = ..., rectified: _Optional[bool] = ...) -> None: ...
+    durable_frames: int
+    replayed: bool
+    def __init__(self, index: _Optional[int] = ..., timestamp_ns: _Optional[int] = ..., T_cw: _Optional[_Iterable[float]] = ..., status: _Optional[_Union[FrameStatus, str]] = ..., message: _Optional[str] = ..., quality: _Optional[_Union[PoseQuality, _Mapping]] = ..., anchors_u: _Optional[_Iterable[float]] = ..., anchors_v: _Optional[_Iterable[float]] = ..., anchors_z: _Optional[_Iterable[float]] = ..., anchors_reliability: _Optional[_Iterable[float]] = ..., depth_encoding: _Optional[_Union[DepthEncoding, str]] = ..., depth: _Optional[bytes] = ..., valid_mask: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., alpha_global: _Optional[float] = ..., scale_initialised: _Optional[bool] = ..., alpha_obs: _Optional[float] = ..., flow_used: _Optional[bool] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., dropped_before: _Optional[int] = ..., relocalized: _Optional[bool] = ..., pose_source: _Optional[str] = ..., cpu_ms: _Optional[_Mapping[str, float]] = ..., camera_pose: _Optional[_Union[CameraPose, _Mapping]] = ..., rectified: _Optional[bool] = ..., durable_frames: _Optional[int] = ..., replayed: _Optional[bool] = ...) -> None: ...
 
 class GetSessionRequest(_message.Message):
     __slots__ = ("session_id",)
@@ -306,20 +314,26 @@ class GetServerStatsRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerStats(_message.Message):
-    __slots__ = ("rss_bytes", "peak_rss_bytes", "sessions_live", "max_sessions", "uptime_s", "identity")
+    __slots__ = ("rss_bytes", "peak_rss_bytes", "sessions_live", "max_sessions", "uptime_s", "identity", "replica_id", "state_store", "draining")
     RSS_BYTES_FIELD_NUMBER: _ClassVar[int]
     PEAK_RSS_BYTES_FIELD_NUMBER: _ClassVar[int]
     SESSIONS_LIVE_FIELD_NUMBER: _ClassVar[int]
     MAX_SESSIONS_FIELD_NUMBER: _ClassVar[int]
     UPTIME_S_FIELD_NUMBER: _ClassVar[int]
     IDENTITY_FIELD_NUMBER: _ClassVar[int]
+    REPLICA_ID_FIELD_NUMBER: _ClassVar[int]
+    STATE_STORE_FIELD_NUMBER: _ClassVar[int]
+    DRAINING_FIELD_NUMBER: _ClassVar[int]
     rss_bytes: int
     peak_rss_bytes: int
     sessions_live: int
     max_sessions: int
     uptime_s: float
     identity: ServedIdentity
-    def __init__(self, rss_bytes: _Optional[int] = ..., peak_rss_bytes: _Optional[int] = ..., sessions_live: _Optional[int] = ..., max_sessions: _Optional[int] = ..., uptime_s: _Optional[float] = ..., identity: _Optional[_Union[ServedIdentity, _Mapping]] = ...) -> None: ...
+    replica_id: str
+    state_store: str
+    draining: bool
+    def __init__(self, rss_bytes: _Optional[int] = ..., peak_rss_bytes: _Optional[int] = ..., sessions_live: _Optional[int] = ..., max_sessions: _Optional[int] = ..., uptime_s: _Optional[float] = ..., identity: _Optional[_Union[ServedIdentity, _Mapping]] = ..., replica_id: _Optional[str] = ..., state_store: _Optional[str] = ..., draining: _Optional[bool] = ...) -> None: ...
 
 class ServedIdentity(_message.Message):
     __slots__ = ("calibrator", "prior", "matcher", "maps")
