@@ -33,9 +33,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import ipaddress
 import json
+import logging
 import math
 import os
+import re
 import tomllib
 import types
 import typing
@@ -262,6 +265,31 @@ class ServerSettings(_Section):
         "max_sessions x (max_queued_frames + 1) waiting ProcessFrame calls + 8 for the other calls",
     )
     keepalive_time_s: float = Field(30.0, gt=0, description="the server pings an idle connection this often, s")
+    # a fleet (service/store.py)
+    state_store: str = Field(
+        "memory",
+        min_length=1,
+        description="where session states live: memory (this replica only) or redis://HOST:PORT/DB "
+        "(shared by every replica: any replica takes a session over when its replica goes away)",
+    )
+    replica_id: str = Field(
+        "",
+        max_length=128,
+        description="this replica's name in the state store (in Kubernetes: the pod name); empty = HOSTNAME-PID",
+    )
+    lease_ttl_s: float = Field(
+        3.0,
+        gt=0,
+        le=600,
+        description="a replica's lease on a session lasts this long unless renewed (renewed every third of it "
+        "while the replica lives); how long a session waits after its replica died, s",
+    )
+    drain_timeout_s: float = Field(
+        10.0,
+        ge=0,
+        description="on SIGTERM: how long in-flight frames may take to be answered before the replica "
+        "flushes its states, releases its leases and exits, s",
+    )
     warmup: bool = Field(True, description="step one dummy frame before reporting SERVING")
     # access
     api_keys: tuple[str, ...] = Field(
@@ -561,6 +589,47 @@ def env_names() -> list[str]:
     return sorted({env_name(k) for k in leaf_keys()} | set(short_env()) | {CONFIG_ENV})
 
 
+# Kubernetes gives every container service-link variables for each Service of its namespace (unless
+# the pod says enableServiceLinks: false): a Service named ``ride`` (or ``ride-NAME``) makes
+# RIDE_SERVICE_HOST, RIDE_SERVICE_PORT, RIDE_SERVICE_PORT_<PORT NAME>, RIDE_PORT=tcp://IP:PORT and
+# RIDE_PORT_<N>_<TCP|UDP|SCTP>[_PROTO|_PORT|_ADDR]. They name no key and are skipped, by name and
+# by the shape of their value, so that a mistyped setting (RIDE_GRCP_PORT=50051) is still an error.
+_LINK_SERVICE = r"RIDE(?:_[A-Z0-9]+)*?"  # RIDE, or RIDE_<NAME> for a Service named ride-<name>
+_LINK_URL = re.compile(r"(?:tcp|udp|sctp)://(?:\[[0-9A-Fa-f:.]+\]|[0-9.]+):[0-9]{1,5}")
+_LINK_VARS = (
+    (re.compile(rf"{_LINK_SERVICE}_SERVICE_HOST"), "ip"),
+    (re.compile(rf"{_LINK_SERVICE}_SERVICE_PORT(?:_[A-Z0-9_]+)?"), "port"),
+    (re.compile(rf"{_LINK_SERVICE}_PORT"), "url"),
+    (re.compile(rf"{_LINK_SERVICE}_PORT_[0-9]{{1,5}}_(?:TCP|UDP|SCTP)"), "url"),
+    (re.compile(rf"{_LINK_SERVICE}_PORT_[0-9]{{1,5}}_(?:TCP|UDP|SCTP)_PROTO"), "proto"),
+    (re.compile(rf"{_LINK_SERVICE}_PORT_[0-9]{{1,5}}_(?:TCP|UDP|SCTP)_PORT"), "port"),
+    (re.compile(rf"{_LINK_SERVICE}_PORT_[0-9]{{1,5}}_(?:TCP|UDP|SCTP)_ADDR"), "ip"),
+)
+
+
+def _is_ip(text: str) -> bool:
+    try:
+        ipaddress.ip_address(text)
+    except ValueError:
+        return False
+    return True
+
+
+def is_service_link(name: str, value: str) -> bool:
+    """Whether ``name=value`` is a Kubernetes service-link variable of a Service named ``ride`` or
+    ``ride-*`` (the environment layer skips them); ``name`` upper-case, ``__`` never in one."""
+    if "__" in name:
+        return False
+    value = value.strip()
+    shapes = {
+        "ip": _is_ip,
+        "port": lambda v: v.isdigit() and 0 < int(v) < 65536,
+        "url": lambda v: _LINK_URL.fullmatch(v) is not None,
+        "proto": lambda v: v in ("tcp", "udp", "sctp"),
+    }
+    return any(rx.fullmatch(name) and shapes[shape](value) for rx, shape in _LINK_VARS)
+
+
 def _env_layer(environ: Mapping[str, str]) -> list[tuple[tuple[str, ...], Any, str]]:
     short, out, bad, seen = short_env(), [], [], {}
     for var in sorted(environ):
@@ -576,6 +645,9 @@ def _env_layer(environ: Mapping[str, str]) -> list[tuple[tuple[str, ...], Any, s
             except ConfigError:
                 bad.append(var)
                 continue
+        elif is_service_link(name, environ[var]):
+            logging.getLogger(__name__).debug("skipping %s: a Kubernetes service-link variable, not a setting", var)
+            continue
         else:
             bad.append(var)
             continue

@@ -62,6 +62,27 @@ class NotReadyError(RideError):
     """The runtime is still loading or warming up."""
 
 
+class RetryLaterError(RideError):
+    """UNAVAILABLE for now; ``retry_after_s`` is when trying again (here or on another replica) may succeed."""
+
+    def __init__(self, message: str, retry_after_s: float):
+        super().__init__(message)
+        self.retry_after_s = float(retry_after_s)
+
+
+class SessionElsewhereError(RetryLaterError):
+    """Another replica holds the session's lease (it steps the session, or it died and its lease
+    has not expired yet): retry after ``retry_after_s``, here or where the session is."""
+
+
+class DrainingError(RetryLaterError):
+    """The replica is stopping: it takes no new session and hands its sessions to the others."""
+
+
+class StoreUnavailableError(RetryLaterError):
+    """The shared state store cannot be reached."""
+
+
 @dataclass(frozen=True, slots=True)
 class Status:
     grpc: str  # grpc.StatusCode name
@@ -81,6 +102,7 @@ STATUS_TABLE: dict[type[BaseException], Status] = {
     ResourceExhaustedError: Status("RESOURCE_EXHAUSTED", 429),
     FrameDroppedError: Status("ABORTED", 409),
     NotReadyError: Status("UNAVAILABLE", 503),
+    RetryLaterError: Status("UNAVAILABLE", 503),
     ModelUnavailableError: Status("UNAVAILABLE", 503),
     RideError: Status("INTERNAL", 500),
 }
@@ -103,3 +125,12 @@ def problem_details(code: str, http: int, detail: str) -> dict[str, Any]:
     type), ``title`` the status phrase, ``status``, ``detail``, and the gRPC status name ``code``
     as an extension member."""
     return {"type": "about:blank", "title": HTTPStatus(http).phrase, "status": http, "detail": detail, "code": code}
+
+
+def retry_after_of(error: BaseException) -> float | None:
+    """How long the caller should wait before trying again, s (None: retrying will not help)."""
+    if isinstance(error, (ResourceExhaustedError, RetryLaterError)):
+        return error.retry_after_s
+    if isinstance(error, NotReadyError):
+        return 1.0
+    return None

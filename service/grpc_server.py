@@ -52,15 +52,16 @@ from ride.errors import ConfigError, InvalidInputError, RideError
 from ride.geometry import make_K
 from ride.records import rss_bytes
 from ride.runtime.pipeline import QueryFrame, Runtime
-from service._gen import ride_pb2 as pb
-from service._gen import ride_pb2_grpc as pb_grpc
+from ride_client._gen import ride_pb2 as pb
+from ride_client._gen import ride_pb2_grpc as pb_grpc
 from service.auth import ApiKeyInterceptor, ApiKeys, owner_of_for, server_credentials
-from service.errors import INTERNAL, NotReadyError, ResourceExhaustedError, TooManyStreamsError, status_of
+from service.errors import INTERNAL, NotReadyError, TooManyStreamsError, retry_after_of, status_of
 from service.metrics import default_metrics, observe_error, observe_frame
 
 if TYPE_CHECKING:
     from service.foxglove_live import FoxgloveLive
 from service.sessions import FrameStream, SessionManager
+from service.store import open_store
 from service.tracing import access_log, continue_trace
 from service.wire import (
     camera_distortion,
@@ -86,11 +87,14 @@ SERVER_ERROR_CODES = frozenset(
 
 
 def _abort(context: grpc.ServicerContext, error: BaseException) -> None:
-    """Answer ``error`` with its STATUS_TABLE code; RESOURCE_EXHAUSTED carries ``retry-after-ms``."""
+    """Answer ``error`` with its STATUS_TABLE code; an error that says when to retry carries
+    ``grpc-retry-pushback-ms`` (which gRPC's own retries honour) and ``retry-after-ms``."""
     st = status_of(error)
     observe_error(error, transport="grpc")
-    if isinstance(error, ResourceExhaustedError):
-        context.set_trailing_metadata((("retry-after-ms", str(math.ceil(error.retry_after_s * 1000))),))
+    retry = retry_after_of(error)
+    if retry is not None:
+        ms = str(math.ceil(retry * 1000))
+        context.set_trailing_metadata((("grpc-retry-pushback-ms", ms), ("retry-after-ms", ms)))
     message = str(error)
     if st is INTERNAL or not isinstance(error, RideError):
         log.error("internal error", exc_info=error)
@@ -213,6 +217,9 @@ class RideServicer(pb_grpc.RideServicer):
             max_sessions=m.max_sessions,
             uptime_s=time.monotonic() - (self.ready_at or 0.0),
             identity=identity_to_proto(m.runtime.identity),
+            replica_id=m.replica_id,
+            state_store=m.store.description,
+            draining=m.draining,
         )
 
     def StreamFrames(
@@ -489,12 +496,18 @@ class RideServer:
     health: health.HealthServicer
     servicer: RideServicer | None = None
     foxglove: FoxgloveLive | None = None  # the live Foxglove server (settings.foxglove_port), if any
+    drain_timeout_s: float = 10.0
 
     def stop(self, grace_s: float | None = None) -> None:
-        """Stop serving (health NOT_SERVING first), wait up to ``grace_s`` for calls, stop the sweeper."""
+        """Stop serving: health NOT_SERVING first (balancers move traffic), then drain the
+        sessions (``SessionManager.drain``: in-flight frames answered, streams ended with
+        UNAVAILABLE, states written, leases released), wait up to ``grace_s`` for other calls,
+        stop the manager's threads."""
         self.health.enter_graceful_shutdown()
+        self.manager.drain(self.drain_timeout_s)
         self.server.stop(grace_s).wait()
         self.manager.stop()
+        self.manager.store.close()
         if self.foxglove is not None:
             self.foxglove.stop()
 
@@ -553,6 +566,11 @@ def serve(
     except BaseException:
         server.stop(None)
         raise
+    try:
+        store = open_store(settings.state_store)
+    except BaseException:
+        server.stop(None)
+        raise
     manager = SessionManager(
         rt,
         max_sessions=settings.max_sessions,
@@ -561,6 +579,9 @@ def serve(
         step_workers=settings.step_limit,
         reloc_phases=settings.reloc_phases,
         snapshot_secret=settings.snapshot_secret,
+        store=store,
+        replica_id=settings.replica_id,
+        lease_ttl_s=settings.lease_ttl_s,
         clock=clock,
     ).start()
     servicer.manager = manager
@@ -576,10 +597,13 @@ def serve(
     for name in ("", SERVICE_NAME):
         health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
     log.info(
-        "serving %s on %s:%d (maps %s, %d steps at once, %d streams, %d handler threads, %s, %s)",
+        "serving %s on %s:%d as replica %s, state store %s (maps %s, %d steps at once, %d streams, "
+        "%d handler threads, %s, %s)",
         SERVICE_NAME,
         host,
         bound,
+        manager.replica_id,
+        store.description,
         sorted(rt.maps),
         manager.step_workers,
         settings.stream_limit,
@@ -587,4 +611,4 @@ def serve(
         "TLS" if credentials else "plaintext",
         f"{len(keys.keys)} API keys" if keys else "no API keys",
     )
-    return RideServer(server, bound, manager, health_servicer, servicer, live)
+    return RideServer(server, bound, manager, health_servicer, servicer, live, settings.drain_timeout_s)

@@ -7,6 +7,7 @@ dashboard's queries, and ``ride serve`` with JSON logs and OTLP export as a real
 from __future__ import annotations
 
 import calendar
+import dataclasses
 import io
 import json
 import logging
@@ -39,8 +40,8 @@ from opentelemetry.sdk.trace.export import SimpleSpanProcessor
 from opentelemetry.sdk.trace.export.in_memory_span_exporter import InMemorySpanExporter
 
 from ride.config import ServerSettings
-from service._gen import ride_pb2 as pb
-from service._gen import ride_pb2_grpc as pb_grpc
+from ride_client._gen import ride_pb2 as pb
+from ride_client._gen import ride_pb2_grpc as pb_grpc
 from service.grpc_server import serve
 from service.http_app import HttpServer
 from service.logs import JsonFormatter, TextFormatter
@@ -526,7 +527,8 @@ def test_metrics_move_after_frames(http_server, seq, frames):
         r = post_frame(c, sid, frames[0])
         assert r.status_code == 200
         timings = r.json()["timings_ms"]
-        assert post_frame(c, sid, frames[0]).status_code == 400  # timestamp not increasing
+        earlier = dataclasses.replace(frames[0], timestamp_ns=frames[0].timestamp_ns - 1)
+        assert post_frame(c, sid, earlier).status_code == 400  # timestamp not increasing
         after = c.get("/metrics").text
         assert (
             _metric(after, "ride_frames_total", transport="http")

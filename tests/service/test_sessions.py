@@ -3,6 +3,7 @@ ownership, close, detach/resume — without any transport."""
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
@@ -157,9 +158,23 @@ def test_invalid_frame_leaves_the_session_unharmed(runtime, seq, frames, referen
     m = SessionManager(runtime)
     sid = _create(m, seq)
     m.process(sid, frames[0])
+    earlier = dataclasses.replace(frames[0], timestamp_ns=frames[0].timestamp_ns - 1)
     with pytest.raises(InvalidInputError, match="does not increase"):
-        m.process(sid, frames[0])
+        m.process(sid, earlier)
     same(m.process(sid, frames[1]).result, reference[1])
+
+
+def test_a_re_sent_frame_is_answered_again_and_changes_nothing(runtime, seq, frames, reference, same):
+    m = SessionManager(runtime)
+    sid = _create(m, seq)
+    first = [m.process(sid, f) for f in frames[:3]]
+    assert [o.replayed for o in first] == [False] * 3
+    assert [o.durable_frames for o in first] == [1, 2, 3]  # the memory store: at once
+    again = m.process(sid, frames[1])  # re-sent after a lost answer: stepped from the kept state before it
+    assert again.replayed and again.result.index == 1
+    same(again.result, reference[1])
+    assert m.get(sid).frames_processed == 3
+    same(m.process(sid, frames[3]).result, reference[3])  # the state went on from frame 2, not from the replay
 
 
 def test_stream_detach_discards_queued_frames_and_resume_continues(gated, seq, frames, reference, same):
