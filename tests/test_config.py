@@ -279,3 +279,49 @@ def test_server_settings_are_the_server_section():
     assert s.max_message_bytes == 4 * 2**20 and not s.tls and not s.auth_enabled
     with pytest.raises(ValueError, match="must be set together"):
         ServerSettings(tls_cert_file="cert.pem")
+
+
+# what the kubelet injects for a Service named `ride` (ports grpc 50051, http 8080) and one named
+# `ride-redis`, into every container of the namespace that does not set enableServiceLinks: false
+K8S_SERVICE_LINKS = {
+    "RIDE_SERVICE_HOST": "10.0.0.1",
+    "RIDE_SERVICE_PORT": "50051",
+    "RIDE_SERVICE_PORT_GRPC": "50051",
+    "RIDE_SERVICE_PORT_HTTP": "8080",
+    "RIDE_PORT": "tcp://10.0.0.1:50051",
+    "RIDE_PORT_50051_TCP": "tcp://10.0.0.1:50051",
+    "RIDE_PORT_50051_TCP_PROTO": "tcp",
+    "RIDE_PORT_50051_TCP_PORT": "50051",
+    "RIDE_PORT_50051_TCP_ADDR": "10.0.0.1",
+    "RIDE_PORT_8080_TCP": "tcp://10.0.0.1:8080",
+    "RIDE_PORT_8080_TCP_PROTO": "tcp",
+    "RIDE_PORT_8080_TCP_PORT": "8080",
+    "RIDE_PORT_8080_TCP_ADDR": "10.0.0.1",
+    "RIDE_REDIS_SERVICE_HOST": "fd00::2",
+    "RIDE_REDIS_SERVICE_PORT": "6379",
+    "RIDE_REDIS_PORT": "tcp://[fd00::2]:6379",
+    "RIDE_REDIS_PORT_6379_TCP_PROTO": "tcp",
+}
+
+
+def test_kubernetes_service_link_variables_are_skipped_and_typos_still_stop(caplog):
+    """The service links of a Service named ``ride`` are not settings: they are skipped (logged at
+    DEBUG) and start-up goes on with the real settings beside them; an unknown RIDE_* variable
+    that is not one of them, or one with the name but not the value of a link, is still an error."""
+    import logging
+
+    with caplog.at_level(logging.DEBUG, logger="ride.config"):
+        cfg = load_config(environ=K8S_SERVICE_LINKS | {"RIDE_GRPC_PORT": "50052", "RIDE_MAX_SESSIONS": "3"})
+    assert cfg.server.grpc_port == 50052 and cfg.server.max_sessions == 3
+    skipped = {r.args[0] for r in caplog.records if r.levelno == logging.DEBUG and "service-link" in r.getMessage()}
+    assert skipped == set(K8S_SERVICE_LINKS)
+    assert not [r for r in caplog.records if r.levelno > logging.DEBUG]
+    for var, value in {
+        "RIDE_GRCP_PORT": "50051",  # a typo of RIDE_GRPC_PORT
+        "RIDE_PORT": "8080",  # a link's name, a setting's value: the kubelet writes tcp://IP:PORT
+        "RIDE_SERVICE_HOST": "ride.default.svc",  # the kubelet writes the cluster IP
+        "RIDE_SERVER__SERVICE_HOST": "10.0.0.1",  # a nested name is never a link
+        "RIDE_SERVICE_PORT": "http",
+    }.items():
+        with pytest.raises(ConfigError, match=rf"unknown setting in the environment: {var}\b"):
+            load_config(environ=K8S_SERVICE_LINKS | {var: value})
