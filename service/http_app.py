@@ -8,7 +8,8 @@ Routes (docs/service.md "HTTP API"; the schema is at /openapi.json): ``/v1/sessi
 ``/v1/sessions/{id}`` (get, delete), ``/v1/sessions/{id}/frames`` (multipart ``image`` +
 ``meta`` JSON → result JSON), ``/v1/sessions/{id}/snapshot``, ``/v1/sessions/{id}/resume``,
 ``/v1/sessions:resume`` (snapshot bytes in the body), ``/v1/maps``, ``/v1/info`` (what the replica
-serves, by sha256, and its load), ``/v1/demo...`` (with a demo route), ``/healthz``, ``/readyz``,
+serves, by sha256, and its load), ``/v1/fleet/sessions`` (every live session in the state store,
+with ``.../{id}/frames`` and ``.../{id}/preview.png`` for the dashboard's Fleet view), ``/v1/demo...`` (with a demo route), ``/healthz``, ``/readyz``,
 ``/metrics`` and the dashboard at ``/``. The schema states the limits the server enforces, links a
 returned session to the operations on it, and declares API-key security only when the server has
 keys (``service.contract``).
@@ -29,13 +30,13 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, contextmanager
 from pathlib import Path
 from typing import Any
 
 import anyio.to_thread
 import uvicorn
-from fastapi import Depends, FastAPI, File, Form, Request, Security, UploadFile
+from fastapi import Depends, FastAPI, File, Form, Query, Request, Security, UploadFile
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
@@ -54,20 +55,25 @@ from service.errors import (
     INTERNAL,
     PROBLEM_JSON,
     NotReadyError,
-    ResourceExhaustedError,
     SessionNotFoundError,
+    StoreUnavailableError,
     problem_details,
+    retry_after_of,
     status_of,
 )
 from service.http_models import (
     CreateSessionIn,
+    FleetFramesOut,
+    FleetOut,
     FrameResultOut,
     InfoOut,
     MapOut,
     SessionOut,
     camera_distortion,
     camera_K,
+    fleet_session_json,
     frame_from_parts,
+    frame_summary_json,
     map_json,
     parse_meta,
     result_json,
@@ -76,6 +82,7 @@ from service.http_models import (
 )
 from service.metrics import CONTENT_TYPE, Metrics, default_metrics, observe_error, observe_frame, observe_rejection
 from service.sessions import FramePolicy, SessionManager, SessionOptions
+from service.store import FRAME_SERIES, SessionMeta, StateStore
 from service.tracing import instrument_http_app
 
 log = logging.getLogger(__name__)
@@ -107,12 +114,7 @@ def error_response(error: BaseException) -> JSONResponse:
     if st is INTERNAL or not isinstance(error, RideError):
         log.error("internal error", exc_info=error)
         return problem_response(INTERNAL.grpc, 500, f"internal error ({type(error).__name__}); see the server log")
-    retry = (
-        error.retry_after_s
-        if isinstance(error, ResourceExhaustedError)
-        else (1.0 if isinstance(error, NotReadyError) else None)
-    )
-    return problem_response(st.grpc, st.http, str(error), retry)
+    return problem_response(st.grpc, st.http, str(error), retry_after_of(error))
 
 
 def allowed_methods(app: FastAPI, method: str, path: str) -> list[str]:
@@ -484,6 +486,89 @@ def create_app(
             metrics=metrics,
         )
         return JSONResponse(result_json(outcome, fm.depth_format, fm.mask_format))
+
+    # ---- the fleet: every live session in the state store (the dashboard's Fleet view) ---------
+
+    def store_dep(m: SessionManager = Depends(manager_dep)) -> StateStore | None:
+        return getattr(m, "store", None)
+
+    @contextmanager
+    def reaching(store: StateStore | None):
+        """An unreachable store (Redis down) is 503 with a retry hint, not a 500."""
+        try:
+            yield
+        except getattr(store, "errors", ()) as e:
+            raise StoreUnavailableError(f"the state store is unreachable ({e}); retry shortly", 1.0) from None
+
+    def visible(store: StateStore | None, owner: str | None) -> list[SessionMeta]:
+        """The store's live sessions this caller may see: with API keys only its own."""
+        metas = [] if store is None else store.sessions()
+        return [x for x in metas if x.owner == owner] if keys else metas
+
+    def fleet_meta(store: StateStore | None, session_id: str, owner: str | None) -> SessionMeta:
+        for x in visible(store, owner):
+            if x.session_id == session_id:
+                return x
+        raise SessionNotFoundError(f"no live session {session_id[:64]!r} in the state store")
+
+    @app.get(
+        "/v1/fleet/sessions",
+        tags=["fleet"],
+        operation_id="fleet_sessions",
+        response_model=FleetOut,
+        responses=errors(503),
+        summary="every live session of the fleet (the state store), the replica holding it and the last writer",
+    )
+    def fleet_sessions(
+        m: SessionManager = Depends(manager_dep),
+        store: StateStore | None = Depends(store_dep),
+        owner: str | None = Depends(owner_dep),
+    ):
+        now = time.time()
+        with reaching(store):
+            rows = [fleet_session_json(x, store.holder(x.session_id), now) for x in visible(store, owner)]
+        return {
+            "replica": getattr(m, "replica_id", None),
+            "state_store": "none" if store is None else store.description,
+            "sessions": rows,
+        }
+
+    @app.get(
+        "/v1/fleet/sessions/{session_id}/frames",
+        tags=["fleet"],
+        operation_id="fleet_frames",
+        response_model=FleetFramesOut,
+        responses=errors(400, 404, 503),
+        summary="a live session's last frame summaries (latency, anchors, scale, pose), oldest first",
+    )
+    def fleet_frames(
+        session_id: str,
+        limit: int = Query(FRAME_SERIES, ge=1, le=FRAME_SERIES, description="at most this many, the newest"),
+        store: StateStore | None = Depends(store_dep),
+        owner: str | None = Depends(owner_dep),
+    ):
+        with reaching(store):
+            fleet_meta(store, session_id, owner)
+            frames = store.frames(session_id, limit)
+        return {"session_id": session_id, "frames": [frame_summary_json(f) for f in frames]}
+
+    @app.get(
+        "/v1/fleet/sessions/{session_id}/preview.png",
+        tags=["fleet"],
+        operation_id="fleet_preview",
+        response_class=Response,
+        responses={200: {"content": {"image/png": {}}}, **errors(404, 503)},
+        summary="a live session's latest depth preview (PNG, at most 160 px wide)",
+    )
+    def fleet_preview(
+        session_id: str, store: StateStore | None = Depends(store_dep), owner: str | None = Depends(owner_dep)
+    ):
+        with reaching(store):
+            fleet_meta(store, session_id, owner)
+            png = store.preview(session_id)
+        if not png:
+            raise SessionNotFoundError(f"session {session_id} has no depth preview yet")
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
     # ---- the dashboard's bundled route (in the schema only when there is one) ------------------
 

@@ -303,6 +303,53 @@ class ProblemOut(BaseModel):
     retry_after_s: float | None = Field(None, description="429 and 503: seconds until a retry may succeed")
 
 
+class FleetSessionOut(BaseModel):
+    """A live session of the fleet as the state store has it (``GET /v1/fleet/sessions``)."""
+
+    session_id: str
+    map_id: str | None
+    width: int = Field(description="frame width, px (0 when the store does not say)")
+    height: int = Field(description="frame height, px (0 when the store does not say)")
+    frames_processed: int = Field(description="frames folded into the state the store holds")
+    last_timestamp_ns: int | None
+    last_timestamp_ns_text: str | None = Field(description="the same as digits (JavaScript loses int64 precision)")
+    updated_at: float = Field(description="unix time of the store's last write for it, s")
+    age_s: float = Field(description="seconds since that write")
+    holder: str | None = Field(description="the replica holding its lease (stepping it); null when free")
+    holder_ttl_s: float | None = Field(description="seconds until that lease expires unless renewed")
+    last_writer: str = Field(description="the replica that wrote its state last")
+
+
+class FleetOut(BaseModel):
+    replica: str | None = Field(description="the replica answering this call")
+    state_store: str = Field(description='"memory" or the Redis URL without its password')
+    sessions: list[FleetSessionOut] = Field(description="most recently updated first")
+
+
+class FrameSummaryOut(BaseModel):
+    """One frame as the dashboard plots it (the store keeps the last 300 per session)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    index: int
+    timestamp_ns: int | None = None
+    t: float | None = Field(None, description="unix time of the result, s")
+    total_ms: float | None = Field(None, description="the step, ms")
+    queue_ms: float | None = Field(None, description="arrival → start of the step, ms")
+    n_anchors: int | None = None
+    alpha_global: float | None = None
+    scale: float | None = Field(None, description="exp(alpha_global)")
+    status: str | None = None
+    pose_source: str | None = None
+    position: list[float | None] | None = Field(None, description="camera position in the map, m (x, y, z)")
+    replica: str | None = Field(None, description="the replica that stepped it")
+
+
+class FleetFramesOut(BaseModel):
+    session_id: str
+    frames: list[FrameSummaryOut] = Field(description="oldest first")
+
+
 # ---- conversions -----------------------------------------------------------------------------
 
 
@@ -312,6 +359,41 @@ def _f(x: float | None) -> float | None:
         return None
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+def _finite(v: Any) -> Any:
+    """``v`` with every non-finite float, also inside lists and dicts, as None (JSON has no NaN)."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, list | tuple):
+        return [_finite(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    return v
+
+
+def fleet_session_json(meta: Any, holder: tuple[str, float] | None, now: float) -> dict[str, Any]:
+    """A ``service.store.SessionMeta`` and its lease holder → ``FleetSessionOut``."""
+    ts = meta.last_timestamp_ns
+    return {
+        "session_id": meta.session_id,
+        "map_id": meta.map_id,
+        "width": meta.width,
+        "height": meta.height,
+        "frames_processed": meta.frames_processed,
+        "last_timestamp_ns": ts,
+        "last_timestamp_ns_text": None if ts is None else str(ts),
+        "updated_at": meta.updated_at,
+        "age_s": max(now - meta.updated_at, 0.0),
+        "holder": None if holder is None else holder[0],
+        "holder_ttl_s": None if holder is None else _f(holder[1]),
+        "last_writer": meta.replica,
+    }
+
+
+def frame_summary_json(summary: dict[str, Any]) -> dict[str, Any]:
+    """A stored frame summary as JSON (non-finite numbers → null)."""
+    return _finite(dict(summary))
 
 
 def _b64(data: bytes) -> str:

@@ -231,6 +231,149 @@ async function render(blob, res) {
   setFrames(state.frames + 1);
 }
 
+// ---- fleet: every live session in the state store, one watched -------------------------------
+
+const fleet = { timer: null, watched: null, previewUrl: null, busy: false };
+
+function showView(viewId) {
+  for (const tab of document.querySelectorAll(".tab")) {
+    const on = tab.dataset.view === viewId;
+    tab.classList.toggle("active", on);
+    $(tab.dataset.view).hidden = !on;
+  }
+  if (viewId === "fleet-view") startFleet(); else stopFleet();
+}
+
+function startFleet() {
+  if (fleet.timer) return;
+  pollFleet();
+  fleet.timer = setInterval(pollFleet, 1000);
+}
+
+function stopFleet() { clearInterval(fleet.timer); fleet.timer = null; }
+
+function ago(s) {
+  if (s < 1) return "now";
+  if (s < 120) return `${s.toFixed(0)} s ago`;
+  return `${(s / 60).toFixed(0)} min ago`;
+}
+
+function cell(tr, text, cls) {
+  const td = document.createElement("td");
+  td.textContent = text;
+  if (cls) td.className = cls;
+  tr.appendChild(td);
+  return td;
+}
+
+function renderFleet(js) {
+  const rows = $("fleet-rows");
+  rows.innerHTML = "";
+  const replicas = new Set();
+  for (const x of js.sessions) {
+    if (x.holder) replicas.add(x.holder);
+    const tr = document.createElement("tr");
+    tr.dataset.sessionId = x.session_id;
+    tr.dataset.holder = x.holder || "";
+    if (x.session_id === fleet.watched) tr.classList.add("watched");
+    cell(tr, x.session_id, "mono");
+    cell(tr, x.map_id ?? "–");
+    const held = cell(tr, x.holder ?? "free", x.holder ? "mono holder" : "holder free");
+    if (x.holder && x.holder_ttl_s != null) held.title = `lease for ${x.holder_ttl_s.toFixed(1)} s more`;
+    cell(tr, x.last_writer, "mono");
+    cell(tr, String(x.frames_processed), "num frames");
+    cell(tr, ago(x.age_s));
+    tr.addEventListener("click", () => watch(x.session_id));
+    rows.appendChild(tr);
+  }
+  if (!js.sessions.length) {
+    const tr = document.createElement("tr");
+    tr.className = "empty";
+    const td = cell(tr, "no live session"); td.colSpan = 6;
+    rows.appendChild(tr);
+  }
+  $("fleet-summary").textContent = `${js.sessions.length} sessions · ${replicas.size} replicas holding · ` +
+    `answered by ${js.replica ?? "?"} · store ${js.state_store}`;
+  const w = js.sessions.find((x) => x.session_id === fleet.watched);
+  if (w) $("watch-holder").textContent = w.holder ?? "free (no lease)";
+}
+
+async function pollFleet() {
+  if (fleet.busy) return;   // a slow answer: skip a beat instead of piling up requests
+  fleet.busy = true;
+  try {
+    renderFleet(await (await api("/v1/fleet/sessions")).json());
+    if (fleet.watched) await pollWatched();
+    $("fleet-error").textContent = "";
+  } catch (e) { $("fleet-error").textContent = String(e.message || e); }
+  fleet.busy = false;
+}
+
+function watch(sid) {
+  fleet.watched = sid;
+  $("fleet-watch").hidden = false;
+  $("watch-id").textContent = sid;
+  for (const tr of document.querySelectorAll("#fleet-rows tr")) tr.classList.toggle("watched", tr.dataset.sessionId === sid);
+  pollFleet();
+}
+
+async function pollWatched() {
+  const sid = fleet.watched;
+  let js;
+  try { js = await (await api(`/v1/fleet/sessions/${sid}/frames`)).json(); }
+  catch (e) { if (String(e.message).startsWith("404")) { $("watch-frame").textContent = "gone from the store"; return; } throw e; }
+  if (sid !== fleet.watched) return;
+  const fr = js.frames;
+  drawPlot("plot-latency", fr.map((f) => f.total_ms), (v) => `${v.toFixed(0)} ms`);
+  drawPlot("plot-anchors", fr.map((f) => f.n_anchors), (v) => v.toFixed(0));
+  drawPlot("plot-scale", fr.map((f) => f.scale), (v) => v.toFixed(3));
+  const last = fr[fr.length - 1];
+  if (!last) { $("watch-frame").textContent = "no frame yet"; return; }
+  const p = last.position;
+  $("watch-frame").textContent = `${last.index}: ${last.status ?? "?"}` + (last.pose_source ? ` (${last.pose_source})` : "") +
+    (last.replica ? ` on ${last.replica}` : "");
+  $("watch-position").textContent = p ? p.map((x) => (x == null ? "–" : x.toFixed(3))).join("  ") : "–";
+  $("watch-anchors").textContent = last.n_anchors ?? "–";
+  $("watch-scale").textContent = last.scale == null ? "–" : `${last.scale.toFixed(4)} (α=${(last.alpha_global ?? NaN).toFixed(4)})`;
+  $("watch-latency").textContent = last.total_ms == null ? "–" : `${last.total_ms.toFixed(1)} ms + queue ${(last.queue_ms ?? 0).toFixed(1)} ms`;
+  if ($("fleet-preview").dataset.index !== String(last.index)) await loadPreview(sid, last.index);
+}
+
+async function loadPreview(sid, index) {
+  // fetched (not an <img src>): an API key travels as a header
+  let blob;
+  try { blob = await (await api(`/v1/fleet/sessions/${sid}/preview.png`)).blob(); }
+  catch (e) { if (String(e.message).startsWith("404")) return; throw e; }
+  if (sid !== fleet.watched) return;
+  if (fleet.previewUrl) URL.revokeObjectURL(fleet.previewUrl);
+  fleet.previewUrl = URL.createObjectURL(blob);
+  $("fleet-preview").src = fleet.previewUrl;
+  $("fleet-preview").dataset.index = String(index);
+}
+
+function drawPlot(id, values, fmt) {
+  const c = $(id), ctx = c.getContext("2d");
+  const W = c.width, H = c.height, pad = 14;
+  ctx.clearRect(0, 0, W, H);
+  const pts = values.map((v, i) => [i, v]).filter(([, v]) => v != null && Number.isFinite(v));
+  c.dataset.points = String(pts.length);
+  ctx.font = "10px sans-serif"; ctx.fillStyle = "#667";
+  if (!pts.length) { ctx.fillText("no data", 4, H / 2); return; }
+  let lo = Math.min(...pts.map((p) => p[1])), hi = Math.max(...pts.map((p) => p[1]));
+  if (hi - lo < 1e-9) { const d = 0.01 * Math.abs(hi) + 1e-6; lo -= d; hi += d; }   // a flat series
+  const n = Math.max(values.length - 1, 1);
+  const x = (i) => 2 + (W - 4) * (i / n), y = (v) => H - pad + (2 * pad - H) * ((v - lo) / (hi - lo));
+  ctx.strokeStyle = "#dde"; ctx.beginPath(); ctx.moveTo(0, y(lo)); ctx.lineTo(W, y(lo)); ctx.moveTo(0, y(hi)); ctx.lineTo(W, y(hi)); ctx.stroke();
+  ctx.strokeStyle = "#4a6fa5"; ctx.lineWidth = 1.5; ctx.beginPath();
+  pts.forEach(([i, v], k) => (k ? ctx.lineTo(x(i), y(v)) : ctx.moveTo(x(i), y(v))));
+  ctx.stroke();
+  ctx.fillStyle = "#4a6fa5";
+  for (const [i, v] of pts) ctx.fillRect(x(i) - 1.5, y(v) - 1.5, 3, 3);
+  ctx.fillStyle = "#667";
+  ctx.fillText(fmt(hi), 4, 10); ctx.fillText(fmt(lo), 4, H - 3);
+  ctx.fillText(`${pts.length} frames`, W - 52, H - 3);
+}
+
 // ---- wiring -----------------------------------------------------------------------------------
 
 async function init() {
@@ -241,6 +384,8 @@ async function init() {
   $("play-btn").addEventListener("click", playDemo);
   $("stop-btn").addEventListener("click", () => { state.playing = false; });
   $("file-input").addEventListener("change", (ev) => uploadFiles(Array.from(ev.target.files)));
+  for (const tab of document.querySelectorAll(".tab")) tab.addEventListener("click", () => showView(tab.dataset.view));
+  if (location.hash === "#fleet") showView("fleet-view");
   drawScale(null);
   await boot();
 }

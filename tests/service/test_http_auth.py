@@ -89,7 +89,7 @@ def test_openapi_declares_api_key_security_only_with_keys(manager):
         ops = [(path, op) for path, item in schema["paths"].items() for op in item.values()]
         v1 = [op for path, op in ops if path.startswith("/v1/")]
         probes = [op for path, op in ops if path in ("/healthz", "/readyz", "/metrics")]
-        assert len(v1) == 9 and len(probes) == 3 and len(ops) == 12
+        assert len(v1) == 12 and len(probes) == 3 and len(ops) == 15
         assert not any("security" in op or "401" in op["responses"] for op in probes)
         schemes = schema["components"].get("securitySchemes")
         if not keys:

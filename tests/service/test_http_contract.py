@@ -115,7 +115,7 @@ def test_schemathesis_finds_no_failure_and_follows_the_links(runtime, seq, tmp_p
     assert report["failures"] == [] and report["errors"] == [], log
     assert proc.returncode == 0, log
     assert {p: report["phases"][p]["status"] for p in PHASES} == dict.fromkeys(PHASES, "success"), log
-    n_operations = 15 if with_demo else 12  # the three demo routes are in the schema only with a demo route
+    n_operations = 18 if with_demo else 15  # the three demo routes are in the schema only with a demo route
     assert report["operations"]["tested"] == report["operations"]["total"] == n_operations, report["operations"]
     followed = _stateful_links(events)
     assert LINKED <= set(followed), sorted(followed)
