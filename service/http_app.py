@@ -245,6 +245,7 @@ def create_app(
         if not tracked:
             tracked.append(m)
             metrics.track_manager(m)
+            m.record_frames = True  # the dashboard's Fleet view shows its frames
         return m
 
     if keys:

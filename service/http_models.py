@@ -164,6 +164,8 @@ class SessionOut(BaseModel):
     idle_s: float
     idle_timeout_s: float
     state_bytes: int
+    replica: str = Field(description="the replica that answered: it serves the session (server.replica_id)")
+    durable_frames: int = Field(ge=0, description="frames folded into the state the state store holds")
 
 
 class MapOut(BaseModel):
@@ -282,6 +284,14 @@ class FrameResultOut(BaseModel):
     camera_pose: CameraPoseOut = Field(description="the camera in the map frame, ROS style (REP 103): T_cw inverted")
     rectified: bool = Field(
         description="the frame was undistorted: pose, anchors and depth are in the rectified camera"
+    )
+    durable_frames: int = Field(
+        ge=0,
+        description="frames of the session folded into the state the state store holds: keep every frame with "
+        "index >= this to re-send after a failover",
+    )
+    replayed: bool = Field(
+        description="a re-sent frame (a processed timestamp, the same frame) answered again; the state is unchanged"
     )
     width: int
     height: int
@@ -423,6 +433,8 @@ def session_json(i: SessionInfo) -> dict[str, Any]:
         "idle_s": i.idle_s,
         "idle_timeout_s": i.idle_timeout_s,
         "state_bytes": i.state_bytes,
+        "replica": i.replica,
+        "durable_frames": i.durable_frames,
     }
 
 
@@ -525,6 +537,8 @@ def result_json(
         "cpu_ms": {k: float(v) for k, v in r.cpu_ms.items()},
         "camera_pose": dict(zip(("position", "orientation_xyzw"), camera_pose(r.T_cw))),
         "rectified": bool(r.rectified),
+        "durable_frames": int(o.durable_frames),
+        "replayed": bool(o.replayed),
         "width": W,
         "height": H,
         "depth": {"format": fmt, "data": _b64(depth_bytes)},

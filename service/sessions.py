@@ -82,8 +82,11 @@ DRAIN_RETRY_S = 0.2  # the retry hint of a draining replica: the session moves a
 
 
 def frame_digest(frame: QueryFrame) -> str:
-    """What identifies a re-sent frame: its pixels, coarse pose and timestamp."""
-    h = hashlib.blake2b(np.ascontiguousarray(frame.image).data, digest_size=16)
+    """What identifies a re-sent frame: every 4th row of its pixels, its size, coarse pose and
+    timestamp (sha1, ~0.2 ms at 640x480; telling a re-send from another frame at the same
+    timestamp needs no more, and a crafted collision could only confuse its own session)."""
+    h = hashlib.sha1(np.ascontiguousarray(frame.image[::4]).data, usedforsecurity=False)
+    h.update(np.asarray(frame.image.shape, np.int64).tobytes())
     h.update(np.ascontiguousarray(frame.T_cw_coarse, np.float64).data)
     h.update(int(frame.timestamp_ns).to_bytes(8, "little", signed=True))
     return h.hexdigest()
@@ -131,7 +134,7 @@ class SessionInfo:
     state_bytes: int
     distortion_model: str = ""  # the frames' lens distortion (ROS CameraInfo names); "" = none
     distortion: tuple[float, ...] = ()  # its coefficients; the results are in the rectified camera
-    replica: str = ""  # the replica holding the session's lease
+    replica: str = ""  # the replica serving the session (it takes the lease whenever it steps it)
     durable_frames: int = 0  # frames folded into the state the store holds
 
 
@@ -314,6 +317,9 @@ class SessionManager:
         self.replica_id = replica_id or default_replica_id()
         self.lease_ttl_s = float(lease_ttl_s)
         self.draining = False
+        # frame summaries and depth previews in the store, for the dashboard's Fleet view: on
+        # with a shared store, and once an HTTP app serves this manager (service.http_app)
+        self.record_frames = self.store.shared
         self._adopting = threading.Lock()  # one load from the store at a time
         self._writer = StoreWriter(self)
         self._renewer: threading.Thread | None = None
@@ -991,7 +997,8 @@ class SessionManager:
         if replayed:
             log.info("re-sent frame answered again", extra={"session_id": s.session_id, "frame_index": result.index})
             return outcome
-        self._writer.summary(s, outcome)
+        if self.record_frames:
+            self._writer.summary(s, outcome)
         for listener in self.frame_listeners:
             try:
                 listener(s.session_id, state, outcome)
@@ -1057,7 +1064,7 @@ class SessionManager:
                 st.nbytes,
                 st.distortion_model,
                 () if st.distortion is None else tuple(map(float, st.distortion)),
-                self.replica_id if s.lease is not None else "",
+                self.replica_id,
                 s.durable,
             )
 

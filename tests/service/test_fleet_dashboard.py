@@ -178,14 +178,29 @@ def two_replicas(runtime):
     if not MANAGER_RECORDS:
         pytest.skip("SessionManager does not write sessions and frame summaries to a state store yet")
     store = MemoryStore()
-    kw = {"lease_ttl_s": 60.0} if "lease_ttl_s" in inspect.signature(SessionManager.__init__).parameters else {}
+    # leases long enough that no renewal tick (every third of it) lets an idle session go mid-test
+    kw = {"lease_ttl_s": 3600.0} if "lease_ttl_s" in inspect.signature(SessionManager.__init__).parameters else {}
     a = SessionManager(runtime, max_sessions=4, store=store, replica_id="replica-a", **kw).start()
     b = SessionManager(runtime, max_sessions=4, store=store, replica_id="replica-b", **kw).start()
+    b.record_frames = True  # as the HTTP app beside replica-b would set it
     srv = start_http(a, ServerSettings(max_sessions=4))
     yield a, b, srv
     srv.stop()
     a.stop()
     b.stop()
+
+
+def _fresh(fn, tries: int = 20):
+    """``fn()``, again when an element it touched went stale: the table is rendered again every
+    second, so an element found just before may be gone."""
+    from selenium.common.exceptions import StaleElementReferenceException
+
+    for _ in range(tries - 1):
+        try:
+            return fn()
+        except StaleElementReferenceException:
+            time.sleep(0.05)
+    return fn()
 
 
 def test_the_fleet_view_lists_both_replicas_and_watches_a_session(browser, two_replicas, seq, frames, tmp_path):
@@ -213,12 +228,14 @@ def test_the_fleet_view_lists_both_replicas_and_watches_a_session(browser, two_r
     row = lambda sid: browser.find_elements(By.CSS_SELECTOR, f'#fleet-rows tr[data-session-id="{sid}"]')  # noqa: E731
     _wait(lambda: row(sid_a) and row(sid_b), 30, "both sessions in the table")
     assert by_id("session-view").is_displayed() is False and by_id("fleet-view").is_displayed()
-    cells = {sid: [td.text for td in row(sid)[0].find_elements(By.TAG_NAME, "td")] for sid in (sid_a, sid_b)}
+    cells = _fresh(
+        lambda: {sid: [td.text for td in row(sid)[0].find_elements(By.TAG_NAME, "td")] for sid in (sid_a, sid_b)}
+    )
     assert cells[sid_a][:5] == [sid_a, "room", "replica-a", "replica-a", str(n_a)], cells
     assert cells[sid_b][:5] == [sid_b, "room", "replica-b", "replica-b", str(n_b)], cells
     assert "2 sessions" in by_id("fleet-summary").text and "answered by replica-a" in by_id("fleet-summary").text
 
-    row(sid_b)[0].click()
+    _fresh(lambda: row(sid_b)[0].click())
     _wait(
         lambda: browser.execute_script("return document.getElementById('fleet-preview').naturalWidth") > 0,
         30,
@@ -247,7 +264,7 @@ def test_the_fleet_view_lists_both_replicas_and_watches_a_session(browser, two_r
     assert line.sum() > 50, line.sum()
 
     # the other session: its own points; the existing session view is still there
-    row(sid_a)[0].click()
+    _fresh(lambda: row(sid_a)[0].click())
     _wait(lambda: by_id("plot-anchors").get_attribute("data-points") == str(n_a), 30, f"{n_a} points of {sid_a}")
     assert by_id("fleet-error").text == ""
     by_id("tab-session").click()

@@ -547,3 +547,15 @@ def test_fuzz_random_and_truncated_payloads_then_identical_results(client, serve
     for fr, ref in zip(frames[1:], reference[1:]):
         assert_result(post_frame(client, sid, fr).json(), ref)
     client.delete(f"/v1/sessions/{sid}")
+
+
+def test_a_re_posted_frame_is_answered_again_with_the_same_depth(client, seq, frames, reference):
+    sid = new_session(client, seq, depth_encoding="FLOAT32_M")
+    first = post_frame(client, sid, frames[0]).json()
+    assert first["replayed"] is False and first["durable_frames"] == 1  # the memory store: at once
+    again = post_frame(client, sid, frames[0]).json()  # its answer was lost: the client posts it again
+    assert again["replayed"] is True and again["depth"] == first["depth"] and again["index"] == 0
+    assert_result(post_frame(client, sid, frames[1]).json(), reference[1])
+    info = client.get(f"/v1/sessions/{sid}").json()
+    assert info["frames_processed"] == 2 and info["durable_frames"] == 2 and info["replica"]
+    client.delete(f"/v1/sessions/{sid}")
