@@ -342,6 +342,14 @@ class ServerSettings(_Section):
                 raise ValueError(f"map {name!r}: {path} is not a file")
         return value
 
+    @field_validator("state_store")
+    @classmethod
+    def _store_url(cls, value: str) -> str:
+        scheme, sep, rest = value.partition("://")
+        if value != "memory" and not (sep and scheme in ("redis", "rediss", "unix") and rest):
+            raise ValueError(f"must be memory or redis://HOST:PORT/DB (rediss:// for TLS), got {value!r}")
+        return value
+
     @field_validator("api_keys", mode="before")
     @classmethod
     def _parse_keys(cls, value: Any) -> Any:
@@ -854,6 +862,8 @@ FLAGS: dict[str, Flag] = {
     "--tls-cert": Flag("server.tls_cert_file", metavar="PEM"),
     "--tls-key": Flag("server.tls_key_file", metavar="PEM"),
     "--demo": Flag("server.demo", action="true"),
+    "--state-store": Flag("server.state_store", metavar="memory|redis://HOST:PORT/DB"),
+    "--replica-id": Flag("server.replica_id", metavar="NAME"),
 }
 PIPELINE_FLAGS = ("--preset", "--prior", "--matcher", "--threads", "--second-pass", "--xfeat-top-k", "--resize-max-px")
 SERVER_FLAGS = (
@@ -872,6 +882,8 @@ SERVER_FLAGS = (
     "--tls-cert",
     "--tls-key",
     "--demo",
+    "--state-store",
+    "--replica-id",
 )
 _DEST = "ride_config_flag"
 

@@ -325,3 +325,12 @@ def test_kubernetes_service_link_variables_are_skipped_and_typos_still_stop(capl
     }.items():
         with pytest.raises(ConfigError, match=rf"unknown setting in the environment: {var}\b"):
             load_config(environ=K8S_SERVICE_LINKS | {var: value})
+
+
+def test_the_state_store_is_memory_or_a_redis_url():
+    assert (
+        load_config(environ={"RIDE_STATE_STORE": "redis://redis:6379/0"}).server.state_store == "redis://redis:6379/0"
+    )
+    assert load_config(sets=["server.state_store=memory"], environ={}).server.state_store == "memory"
+    with pytest.raises(ConfigError, match="memory or redis://HOST:PORT/DB"):
+        load_config(environ={"RIDE_STATE_STORE": "redis:/nowhere"})
