@@ -43,6 +43,7 @@ def _cmd_synth(a: argparse.Namespace) -> int:
         height=a.height,
         fps=a.fps,
         n_gaussians=a.gaussians,
+        route=a.route,
         progress=not a.quiet,
     )
     meta = json.loads((Path(out) / "synth.json").read_text())
@@ -409,6 +410,13 @@ def build_parser(plugins: Mapping[tuple[str, ...], Command | Exception] | None =
     s.add_argument("--height", type=int, default=480)
     s.add_argument("--fps", type=float, default=15.0)
     s.add_argument("--gaussians", type=int, default=300_000, help="static world size")
+    s.add_argument(
+        "--route",
+        choices=["robot", "head"],
+        default="robot",
+        help="how the camera is carried: robot (slow, the training worlds) or head (a head-mounted camera "
+        "on a walking person: faster, gait bob, quick looks around)",
+    )
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(fn=_cmd_synth)
 

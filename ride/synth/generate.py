@@ -27,7 +27,7 @@ from ride.render.ply import write_ply
 from ride.render.renderer import RenderConfig, render
 from ride.synth.degrade import DegradeConfig, DegradedMap, degrade_map
 from ride.synth.movers import MoverConfig, MovingObject, place_movers
-from ride.synth.route import Route, RouteConfig, make_route
+from ride.synth.route import ROUTE_STYLES, Route, RouteConfig, make_route
 from ride.synth.sensor import SensorConfig, apply_sensor, exposure_gain
 from ride.synth.world import World, WorldConfig, build_world, gaussians_from_surfaces, stream
 
@@ -226,6 +226,7 @@ def generate_sequence(
     height: int = 480,
     fps: float = 15.0,
     n_gaussians: int = 300_000,
+    route: str = "robot",
     progress: bool = True,
 ) -> Path:
     """Generate the synthetic sequence of ``seed`` into ``out_dir`` and return its path.
@@ -233,6 +234,11 @@ def generate_sequence(
     out_dir gets a TUM RGB-D sequence (rgb/ with sensor effects, depth/ ground truth from the
     full world incl. moving objects, groundtruth.txt camera-to-world, camera.json), ``map.ply``
     (the degraded static map) and ``synth.json`` (version, seed, config, counts, objects).
+    ``route``: how the camera is carried (``ride.synth.route.ROUTE_STYLES``: robot, head).
     """
-    cfg = SynthConfig(n_frames=n_frames, width=width, height=height, fps=fps, n_gaussians=n_gaussians)
+    if route not in ROUTE_STYLES:
+        raise ConfigError(f"unknown route style {route!r}; one of {sorted(ROUTE_STYLES)}")
+    cfg = SynthConfig(
+        n_frames=n_frames, width=width, height=height, fps=fps, n_gaussians=n_gaussians, route=ROUTE_STYLES[route]
+    )
     return write_sequence(build_scene(seed, cfg), out_dir, progress=progress)

@@ -57,6 +57,30 @@ class RouteConfig:
             raise ConfigError("route.yaw_rate_max_dps and periods must be > 0")
 
 
+# Route styles (``ride synth --route``): how the camera is carried. ``robot`` (the default, the
+# training and validation worlds) rolls at a walking pace and looks around slowly; ``head`` is a
+# head-mounted camera on a walking person: faster (1.0-1.4 m/s), a stronger gait bob, wider and
+# quicker looks around (yaw rate up to 120 °/s), more pitch and roll wobble.
+ROUTE_STYLES: dict[str, RouteConfig] = {
+    "robot": RouteConfig(),
+    "head": RouteConfig(
+        speed_mps=(1.0, 1.4),
+        speed_variation=0.15,
+        speed_bounds_mps=(0.8, 1.7),
+        speed_period_s=(4.0, 8.0),
+        height_m=(1.5, 1.75),
+        bob_m=0.025,
+        bob_hz=1.9,
+        pitch_deg=(-18.0, -2.0),
+        pitch_wobble_deg=5.0,
+        roll_wobble_deg=2.5,
+        look_around_deg=(25.0, 50.0),
+        look_period_s=(3.0, 6.0),
+        yaw_rate_max_dps=120.0,
+    ),
+}
+
+
 @dataclass(frozen=True, eq=False)
 class Route:
     """Camera poses at frame times."""

@@ -21,7 +21,7 @@ from ride.render.renderer import render
 from ride.synth import SynthConfig, build_scene, build_world, generate_sequence, render_frame, synth_map
 from ride.synth.degrade import DegradeConfig
 from ride.synth.generate import config_from_dict, write_sequence
-from ride.synth.route import RouteConfig, make_route
+from ride.synth.route import ROUTE_STYLES, RouteConfig, make_route
 from ride.synth.textures import PHOTO_FILES, load_photo
 from ride.synth.world import stream
 
@@ -125,6 +125,26 @@ class TestRoute:
         a = make_route(world.layout, 20, 15.0, stream(0, "route"))
         b = make_route(world.layout, 200, 15.0, stream(0, "route"))
         np.testing.assert_allclose(a.T_wc, b.T_wc[:20], atol=1e-9)
+
+    @pytest.mark.parametrize("seed", [0, 1, 2])
+    def test_a_head_mounted_route_is_faster_and_turns_quicker_and_stays_inside(self, seed):
+        world = build_world(seed, n_gaussians=2_000)
+        fps = 15.0
+        robot = make_route(world.layout, 300, fps, stream(seed, "route"), ROUTE_STYLES["robot"])
+        head = make_route(world.layout, 300, fps, stream(seed, "route"), ROUTE_STYLES["head"])
+        speed = np.linalg.norm(np.diff(head.positions, axis=0), axis=1) * fps
+        assert 0.8 <= np.median(speed) <= 1.7 and np.median(speed) > 1.5 * np.median(
+            np.linalg.norm(np.diff(robot.positions, axis=0), axis=1) * fps
+        )  # about 8 cm between frames at 15 Hz, as a walking person's head camera
+
+        def yaw_rate(r):
+            fwd = r.T_wc[:, :3, 2]
+            return np.degrees(np.abs(np.diff(np.unwrap(np.arctan2(fwd[:, 1], fwd[:, 0]))))) * fps
+
+        assert yaw_rate(head).max() <= 121.0 and np.percentile(yaw_rate(head), 90) > np.percentile(yaw_rate(robot), 90)
+        assert world.layout.clearance(head.positions[:, :2]).min() >= 0.5
+        with pytest.raises(ConfigError, match="unknown route style"):
+            generate_sequence(0, "unused", route="drone")
 
     def test_bad_route_config_is_rejected(self):
         with pytest.raises(ConfigError):
