@@ -10,87 +10,25 @@
 from __future__ import annotations
 
 import asyncio
-import random
-from collections.abc import AsyncIterator, Iterable, Sequence
+from collections.abc import AsyncIterator, Iterable
 
 import grpc
 from grpc import aio
 
 from ride_client._gen import ride_pb2 as pb
-from ride_client._gen import ride_pb2_grpc as pb_grpc
-from ride_client.client import (
-    DEFAULT_MAX_MESSAGE_BYTES,
-    NewSession,
-    auth_metadata,
-    channel_options,
-    classify,
-    parse_endpoints,
-)
+from ride_client.client import NewSession, _Client, classify
 from ride_client.errors import FailoverError, RemoteError, SessionLostError, remote_error
 from ride_client.frames import Frame
 from ride_client.results import Result, SessionInfo, info_from_proto, result_from_proto
 from ride_client.route import Route, backoff_s
 
 
-class AsyncRideClient:
+class AsyncRideClient(_Client):
     """``RideClient`` on asyncio (arguments and counters as there). Create it inside the running
     event loop that uses it."""
 
-    def __init__(
-        self,
-        endpoints: str | Sequence[str],
-        *,
-        api_key: str | None = None,
-        root_certificates: bytes | None = None,
-        tls: bool = False,
-        tls_server_name: str | None = None,
-        timeout_s: float = 10.0,
-        result_timeout_s: float = 30.0,
-        reconnect_timeout_s: float = 60.0,
-        window: int = 4,
-        backoff_initial_s: float = 0.05,
-        backoff_max_s: float = 2.0,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-        seed: int | None = None,
-    ):
-        self.endpoints = parse_endpoints(endpoints)
-        self.metadata = auth_metadata(api_key)
-        self.timeout_s = timeout_s
-        self.result_timeout_s = result_timeout_s
-        self.reconnect_timeout_s = reconnect_timeout_s
-        self.window = window
-        self.backoff_initial_s = backoff_initial_s
-        self.backoff_max_s = backoff_max_s
-        self._options = channel_options(max_message_bytes, tls_server_name)
-        self._creds = (
-            grpc.ssl_channel_credentials(root_certificates=root_certificates)
-            if tls or root_certificates is not None
-            else None
-        )
-        self._channels: dict[str, aio.Channel] = {}
-        self._current = 0
-        self._rng = random.Random(seed)
-        self.failovers = self.frames_sent = self.resends = self.duplicates = 0
-
-    @property
-    def endpoint(self) -> str:
-        return self.endpoints[self._current]
-
-    def _stub(self) -> pb_grpc.RideStub:
-        address = self.endpoint
-        ch = self._channels.get(address)
-        if ch is None:
-            ch = (
-                aio.insecure_channel(address, options=self._options)
-                if self._creds is None
-                else aio.secure_channel(address, self._creds, options=self._options)
-            )
-            self._channels[address] = ch
-        return pb_grpc.RideStub(ch)
-
-    def next_endpoint(self) -> str:
-        self._current = (self._current + 1) % len(self.endpoints)
-        return self.endpoint
+    _insecure_channel = staticmethod(aio.insecure_channel)
+    _secure_channel = staticmethod(aio.secure_channel)
 
     async def close(self) -> None:
         for ch in self._channels.values():

@@ -132,17 +132,12 @@ def classify(err: RemoteError) -> str:
     return "failover" if err.code in FAILOVER_CODES else "fatal"
 
 
-class RideClient:
-    """A client of one or more replicas of the RIDE service.
+class _Client:
+    """What the sync and the asyncio client share: the endpoints, credentials and settings, the
+    counters, and one channel per endpoint (made by ``_insecure_channel`` / ``_secure_channel``)."""
 
-    ``endpoints``: a list of HOST:PORT, a comma-separated string of them, or one load-balanced
-    address. Unary calls go to the current endpoint with deadline ``timeout_s``; a stream that
-    breaks moves the route to the next endpoint (the same one when there is only one). ``api_key``
-    travels as metadata ``x-api-key``; ``root_certificates`` (PEM) or ``tls=True`` make every
-    channel TLS. ``result_timeout_s``: a frame in flight with no answer for that long is a
-    failure (the stream is cancelled and the session resumed elsewhere). ``reconnect_timeout_s``
-    bounds one failover: failures without a result in between for that long raise FailoverError.
-    Counters ``failovers``, ``frames_sent``, ``resends`` and ``duplicates`` sum over routes."""
+    _insecure_channel = staticmethod(grpc.insecure_channel)
+    _secure_channel = staticmethod(grpc.secure_channel)
 
     def __init__(
         self,
@@ -175,12 +170,10 @@ class RideClient:
             if tls or root_certificates is not None
             else None
         )
-        self._channels: dict[str, grpc.Channel] = {}
+        self._channels: dict = {}  # endpoint → its channel
         self._current = 0
         self._rng = random.Random(seed)
         self.failovers = self.frames_sent = self.resends = self.duplicates = 0
-
-    # ---- channels --------------------------------------------------------------------------
 
     @property
     def endpoint(self) -> str:
@@ -191,9 +184,9 @@ class RideClient:
         ch = self._channels.get(address)
         if ch is None:
             ch = (
-                grpc.insecure_channel(address, options=self._options)
+                self._insecure_channel(address, options=self._options)
                 if self._creds is None
-                else grpc.secure_channel(address, self._creds, options=self._options)
+                else self._secure_channel(address, self._creds, options=self._options)
             )
             self._channels[address] = ch
         return pb_grpc.RideStub(ch)
@@ -202,6 +195,19 @@ class RideClient:
         """Move on to the next endpoint of the list (round robin) and return it."""
         self._current = (self._current + 1) % len(self.endpoints)
         return self.endpoint
+
+
+class RideClient(_Client):
+    """A client of one or more replicas of the RIDE service.
+
+    ``endpoints``: a list of HOST:PORT, a comma-separated string of them, or one load-balanced
+    address. Unary calls go to the current endpoint with deadline ``timeout_s``; a stream that
+    breaks moves the route to the next endpoint (the same one when there is only one). ``api_key``
+    travels as metadata ``x-api-key``; ``root_certificates`` (PEM) or ``tls=True`` make every
+    channel TLS. ``result_timeout_s``: a frame in flight with no answer for that long is a
+    failure (the stream is cancelled and the session resumed elsewhere). ``reconnect_timeout_s``
+    bounds one failover: failures without a result in between for that long raise FailoverError.
+    Counters ``failovers``, ``frames_sent``, ``resends`` and ``duplicates`` sum over routes."""
 
     def close(self) -> None:
         for ch in self._channels.values():
