@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 
 from ride.data.sequence import Sequence
-from ride.eval.reloc_eval import perturb_pose
 from ride.render.ply import read_ply
 from ride.runtime.pipeline import QueryFrame, Runtime
 from ride.synth import generate_sequence
 from ride_client import Frame, NewSession
 from service.grpc_server import ServerSettings, serve
+from service.main import coarse_frames
 
 N_FRAMES = 10
 
@@ -45,17 +45,8 @@ def client_runtime(client_seq) -> Runtime:
 @pytest.fixture(scope="session")
 def route_frames(client_seq) -> list[Frame]:
     """The route's frames with coarse poses 5 cm / 2° off, seeded per frame, as ride_client Frames."""
-    seq = client_seq
-    return [
-        Frame.of(
-            QueryFrame(
-                seq.load_rgb(i),
-                perturb_pose(seq[i].T_cw, 0.05, 2.0, np.random.default_rng([0, i])),
-                int(round(seq[i].timestamp * 1e9)),
-            )
-        )
-        for i in range(N_FRAMES)
-    ]
+    frames = coarse_frames(client_seq, list(range(N_FRAMES)), seed=0, noise_t_m=0.05, noise_r_deg=2.0)
+    return [Frame.of(f) for f in frames]
 
 
 @pytest.fixture(scope="session")

@@ -12,13 +12,12 @@ from __future__ import annotations
 import threading
 import time
 
-import numpy as np
 import pytest
 
 from ride.data.sequence import Sequence
-from ride.eval.reloc_eval import perturb_pose
 from ride.synth import generate_sequence
 from ride_client import Frame, NewSession, RideClient
+from service.main import coarse_frames
 from service.store import RedisStore
 from tests import fleet
 
@@ -39,14 +38,7 @@ def world(tmp_path_factory):
         progress=False,
     )
     seq = Sequence(root)
-    frames = [
-        Frame(
-            seq.load_rgb(i),
-            perturb_pose(seq[i].T_cw, 0.05, 2.0, np.random.default_rng([0, i])),
-            int(round(seq[i].timestamp * 1e9)),
-        )
-        for i in range(N)
-    ]
+    frames = [Frame.of(f) for f in coarse_frames(seq, list(range(N)), seed=0, noise_t_m=0.05, noise_r_deg=2.0)]
     return seq, frames
 
 

@@ -16,11 +16,11 @@ import grpc
 from grpc import aio
 
 from ride_client._gen import ride_pb2 as pb
-from ride_client.client import NewSession, _Client, classify
+from ride_client.client import NewSession, _Client, _RouteStream, classify
 from ride_client.errors import FailoverError, RemoteError, SessionLostError, remote_error
 from ride_client.frames import Frame
 from ride_client.results import Result, SessionInfo, info_from_proto, result_from_proto
-from ride_client.route import Route, backoff_s
+from ride_client.route import backoff_s
 
 
 class AsyncRideClient(_Client):
@@ -124,26 +124,8 @@ class AsyncRideClient(_Client):
         )
 
 
-class AsyncRouteStream:
+class AsyncRouteStream(_RouteStream):
     """``RouteStream`` for ``async for``."""
-
-    def __init__(self, client: AsyncRideClient, info: SessionInfo, frames, *, window: int, result_timeout_s: float):
-        self.client = client
-        self.session_id = info.session_id
-        self.replica = info.replica
-        self.route: Route[Frame] = Route(window=window, first_index=info.frames_processed)
-        self.result_timeout_s = result_timeout_s
-        self.failovers = 0
-        self._frames = frames
-        self._started = False
-
-    @property
-    def frames_sent(self) -> int:
-        return self.route.frames_sent
-
-    @property
-    def resends(self) -> int:
-        return self.route.resends
 
     def __aiter__(self) -> AsyncIterator[Result]:
         if self._started:

@@ -361,20 +361,11 @@ def _read(call, out: queue.Queue) -> None:
         out.put(("error", e))
 
 
-class RouteStream:
-    """One route through a session (``RideClient.stream_route``); iterate it once for the results.
-    ``session_id``, ``replica`` (of the last resume or creation), ``failovers`` and the ``route``
-    (a ``ride_client.route.Route``: frames_sent, resends, duplicates, kept) tell how it went."""
+class _RouteStream:
+    """What the sync and the asyncio route streams share: the session, the failover bookkeeping
+    (a ``ride_client.route.Route``) and its counters."""
 
-    def __init__(
-        self,
-        client: RideClient,
-        info: SessionInfo,
-        frames: Iterable,
-        *,
-        window: int,
-        result_timeout_s: float,
-    ):
+    def __init__(self, client, info: SessionInfo, frames, *, window: int, result_timeout_s: float):
         self.client = client
         self.session_id = info.session_id
         self.replica = info.replica
@@ -391,6 +382,12 @@ class RouteStream:
     @property
     def resends(self) -> int:
         return self.route.resends
+
+
+class RouteStream(_RouteStream):
+    """One route through a session (``RideClient.stream_route``); iterate it once for the results.
+    ``session_id``, ``replica`` (of the last resume or creation), ``failovers`` and the ``route``
+    (a ``ride_client.route.Route``: frames_sent, resends, duplicates, kept) tell how it went."""
 
     def __iter__(self) -> Iterator[Result]:
         if self._started:
