@@ -28,8 +28,10 @@ set that torch.topk and ONNX TopK resolve differently, so on such frames η is c
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
+import shutil
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -54,6 +56,7 @@ from ride.calibrate.calibrator import (
     MANIFEST_NAME,
     ONNX_NAME,
     OUTPUT_NAMES,
+    SIZES_DIR,
     STATE_FIELDS,
 )
 from ride.errors import ConfigError, RideError
@@ -367,16 +370,30 @@ def measure_parity(
 
 
 def _load(model_or_checkpoint: RideCalibrator | str | Path) -> tuple[RideCalibrator, dict[str, Any]]:
-    """The model and the manifest's ``checkpoint`` entry (nulls for a bare model)."""
+    """The model and the manifest's ``checkpoint`` entry (nulls for a bare model, but for the
+    sha256 of its weights, by which a set of graphs proves one model)."""
     if isinstance(model_or_checkpoint, RideCalibrator):
-        return model_or_checkpoint.eval(), {"path": None, "config_hash": None, "stage": None, "metrics": None}
+        model = model_or_checkpoint.eval()
+        entry = {"path": None, "config_hash": None, "stage": None, "metrics": None}
+        return model, {**entry, "weights_sha256": weights_sha256(model)}
     model, ck = load_checkpoint(model_or_checkpoint, return_dict=True)
     return model, {
         "path": str(model_or_checkpoint),
         "config_hash": ck["config_hash"],
         "stage": ck["stage"],
         "metrics": ck["metrics"],
+        "weights_sha256": weights_sha256(model),
     }
+
+
+def weights_sha256(model: RideCalibrator) -> str:
+    """sha256 over the model's tensors in state_dict order (name, dtype, shape, bytes)."""
+    h = hashlib.sha256()
+    for k, v in model.state_dict().items():
+        t = v.detach().cpu().contiguous()
+        h.update(f"{k}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()
 
 
 def _check_args(height: int, width: int, max_anchors: int, opset: int) -> None:
@@ -490,34 +507,92 @@ def export_calibrator(
     return manifest
 
 
+# The working sizes ``ride export`` writes by default: 4:3 (the primary graph, the training size),
+# 3:2 and about 16:9 (368/208 = 1.769), each near 76,800 pixels and in multiples of 16.
+DEFAULT_SIZES: tuple[tuple[int, int], ...] = ((320, 240), (336, 224), (368, 208))
+
+
+def parse_sizes(text: str) -> tuple[tuple[int, int], ...]:
+    """``"320x240,336x224"`` → ((320, 240), (336, 224)); ConfigError naming a bad entry."""
+    out = []
+    for part in text.split(","):
+        w, sep, h = part.strip().partition("x")
+        if not sep or not w.isdigit() or not h.isdigit():
+            raise ConfigError(f"export: sizes are WxH, comma separated (e.g. 320x240,336x224); got {part!r}")
+        out.append((int(w), int(h)))
+    if len(set(out)) != len(out):
+        raise ConfigError(f"export: size listed twice in {text!r}")
+    return tuple(out)
+
+
+def export_calibrator_set(
+    model_or_checkpoint: RideCalibrator | str | Path,
+    out_dir: str | Path,
+    *,
+    sizes: Sequence[tuple[int, int]] = DEFAULT_SIZES,
+    max_anchors: int = 256,
+    opset: int = DEFAULT_OPSET,
+) -> list[dict[str, Any]]:
+    """The calibrator at every (W, H) of ``sizes``: the first is the primary graph in ``out_dir``,
+    each other in ``out_dir/sizes/<W>x<H>/`` (``ride.calibrate.calibrator.CalibratorSet``), each
+    checked as ``export_calibrator`` checks one. Size folders not in ``sizes`` are removed, so
+    the folder holds exactly this export. Returns the manifests, primary first."""
+    if not sizes:
+        raise ConfigError("export: at least one size")
+    for w, h in sizes:
+        _check_args(h, w, max_anchors, opset)
+    out_dir = Path(out_dir)
+    manifests = []
+    for k, (w, h) in enumerate(sizes):
+        d = out_dir if k == 0 else out_dir / SIZES_DIR / f"{w}x{h}"
+        manifests.append(
+            export_calibrator(model_or_checkpoint, d, height=h, width=w, max_anchors=max_anchors, opset=opset)
+        )
+    keep = {f"{w}x{h}" for w, h in sizes[1:]}
+    for d in sorted((out_dir / SIZES_DIR).glob("*")) if (out_dir / SIZES_DIR).is_dir() else []:
+        if d.name not in keep:
+            shutil.rmtree(d)
+    if (out_dir / SIZES_DIR).is_dir() and not any((out_dir / SIZES_DIR).iterdir()):
+        (out_dir / SIZES_DIR).rmdir()
+    return manifests
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``--checkpoint CKPT --out DIR [--height H --width W --max-anchors M --opset N]``."""
+    """``--checkpoint CKPT --out DIR [--sizes WxH,... | --height H --width W] [--max-anchors M --opset N]``."""
     ap = argparse.ArgumentParser(prog="ride export", description="Export the learned calibrator to ONNX.")
     ap.add_argument("--checkpoint", required=True, type=Path, help="a models.train checkpoint (.pt)")
     ap.add_argument("--out", required=True, type=Path, help="folder for calibrator.onnx and manifest.json")
-    ap.add_argument("--height", type=int, default=240, help="working height, px (multiple of 16)")
-    ap.add_argument("--width", type=int, default=320, help="working width, px (multiple of 16)")
+    ap.add_argument(
+        "--sizes",
+        default=None,
+        help="working sizes WxH, comma separated, the primary first; the others go to OUT/sizes/WxH/ "
+        f"(default {','.join(f'{w}x{h}' for w, h in DEFAULT_SIZES)}; multiples of 16)",
+    )
+    ap.add_argument("--height", type=int, default=None, help="one working size only: height, px (multiple of 16)")
+    ap.add_argument("--width", type=int, default=None, help="one working size only: width, px (multiple of 16)")
     ap.add_argument("--max-anchors", type=int, default=256, help="anchor slots (the runtime pads/truncates)")
     ap.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset (>= {MIN_OPSET})")
     args = ap.parse_args(argv)
     try:
-        m = export_calibrator(
-            args.checkpoint,
-            args.out,
-            height=args.height,
-            width=args.width,
-            max_anchors=args.max_anchors,
-            opset=args.opset,
+        if args.sizes is not None and (args.width is not None or args.height is not None):
+            raise ConfigError("export: --sizes or --width/--height, not both")
+        if args.width is not None or args.height is not None:
+            sizes: tuple[tuple[int, int], ...] = ((args.width or 320, args.height or 240),)
+        else:
+            sizes = parse_sizes(args.sizes) if args.sizes is not None else DEFAULT_SIZES
+        ms = export_calibrator_set(
+            args.checkpoint, args.out, sizes=sizes, max_anchors=args.max_anchors, opset=args.opset
         )
     except RideError as e:
         print(f"ride export: {e}", file=sys.stderr)
         return 2
-    chain = m["parity"][f"chain_{CHAIN_FRAMES}_frames"]
-    print(
-        f"wrote {args.out / ONNX_NAME} and {MANIFEST_NAME} ({args.width}x{args.height}, {m['max_anchors']} "
-        f"anchors, opset {m['opset']}); parity over a {CHAIN_FRAMES}-frame chain: depth max rel "
-        f"{chain['depth']['max_rel']:.1e}"
-    )
+    for (w, h), m in zip(sizes, ms):
+        chain = m["parity"][f"chain_{CHAIN_FRAMES}_frames"]
+        where = args.out if (w, h) == sizes[0] else args.out / SIZES_DIR / f"{w}x{h}"
+        print(
+            f"wrote {where / ONNX_NAME} and {MANIFEST_NAME} ({w}x{h}, {m['max_anchors']} anchors, opset "
+            f"{m['opset']}); parity over a {CHAIN_FRAMES}-frame chain: depth max rel {chain['depth']['max_rel']:.1e}"
+        )
     return 0
 
 

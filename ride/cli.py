@@ -356,13 +356,20 @@ def version_report() -> str:
     """``ride --version``: the package, the weights it ships (sha256 prefixes, what a snapshot's
     identity and the service's /v1/info report in full), the wire API and the state format."""
     from ride import API_VERSION
+    from ride.calibrate.calibrator import graph_files, identity_sha256
     from ride.onnx_session import file_sha256
     from ride.paths import ARTIFACTS
     from ride.runtime.state import STATE_VERSION
 
     lines = [f"ride {_version()} ({DISTRIBUTION})"]
+    graphs = [p for p in graph_files(ARTIFACTS / "calibrator") if p.is_file()]
+    if graphs:  # the identity of the calibrator at all its working sizes, as the runtime reports it
+        sizes = f" + {len(graphs) - 1} sizes" if len(graphs) > 1 else ""
+        digest = identity_sha256([file_sha256(p) for p in graphs])[:12]
+        lines.append(f"{'calibrator':<11}calibrator.onnx{sizes}  sha256 {digest}")
+    else:
+        lines.append(f"{'calibrator':<11}calibrator.onnx  sha256 missing")
     for name, path in (
-        ("calibrator", ARTIFACTS / "calibrator" / "calibrator.onnx"),
         ("prior", ARTIFACTS / "prior" / "fastdepth_224.onnx"),
         ("matcher", ARTIFACTS / "xfeat" / "xfeat_backbone.onnx"),
     ):

@@ -116,6 +116,12 @@ class PipelineSettings(_Section):
         2, ge=1, le=256, description="onnxruntime intra-op threads of each graph (prior, XFeat, calibrator)"
     )
     calibrator_dir: Path = Field(ARTIFACTS / "calibrator", description="folder of calibrator.onnx and its manifest")
+    calibrator_aspect: Literal["nearest", "fixed"] = Field(
+        "nearest",
+        description="which working size a session's calibrator runs at: nearest (the exported size whose "
+        "aspect ratio is nearest the frame's; calibrator_dir/sizes/) | fixed (always the primary "
+        "graph's, the frame resized to it)",
+    )
     providers: tuple[str, ...] = Field(
         ("CPUExecutionProvider",),
         min_length=1,
@@ -182,6 +188,7 @@ class PipelineSettings(_Section):
             providers=self.providers,
             threads=self.threads,
             prior_qdq=self.prior_qdq,
+            calibrator_aspect=self.calibrator_aspect,
         )
 
 

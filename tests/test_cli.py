@@ -369,12 +369,14 @@ def test_help_lists_every_command_and_version_prints(capsys):
     out = capsys.readouterr().out
     assert e.value.code == 0 and re.match(r"ride \d+\.\d+\.\d+\S* \(ride-depth\)\n", out), out
     # the shipped weights by sha256 prefix (those of the runtime's identity), the API, the state format
+    from ride.calibrate.calibrator import graph_files, identity_sha256
     from ride.onnx_session import file_sha256
     from ride.paths import ARTIFACTS
     from ride.runtime.state import STATE_VERSION
 
-    for name, path in (("calibrator", "calibrator/calibrator.onnx"), ("matcher", "xfeat/xfeat_backbone.onnx")):
-        assert re.search(rf"^{name} +\S+ +sha256 {file_sha256(ARTIFACTS / path)[:12]}$", out, re.M), out
+    calib = identity_sha256([file_sha256(p) for p in graph_files(ARTIFACTS / "calibrator")])
+    assert re.search(rf"^calibrator +calibrator\.onnx( \+ \d sizes)? +sha256 {calib[:12]}$", out, re.M), out
+    assert re.search(rf"^matcher +\S+ +sha256 {file_sha256(ARTIFACTS / 'xfeat/xfeat_backbone.onnx')[:12]}$", out, re.M)
     from ride_client._gen import ride_pb2
 
     assert re.search(rf"^api +{re.escape(ride_pb2.DESCRIPTOR.package)} ", out, re.M), out  # the proto's own package

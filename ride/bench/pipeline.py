@@ -69,7 +69,7 @@ def bench_pipeline(
         "warmup": warmup,
         "timed_frames": len(rows),
         "size": [seq.camera.width, seq.camera.height],
-        "working_size": list(runtime.working_size),
+        "working_size": list(runtime.working_size_for(seq.camera.width, seq.camera.height)),
         "prior": pipeline.prior,
         "matcher": pipeline.matcher,
         "providers": runtime.calibrator.providers,

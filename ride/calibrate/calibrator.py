@@ -23,6 +23,7 @@ serves any number of sessions.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import struct
@@ -433,3 +434,102 @@ class CalibratorRuntime:
         )
         new_state = CalibratorStateArrays(**{f: out[f"state_out_{f}"] for f in STATE_FIELDS})
         return result, new_state
+
+
+SIZES_DIR = "sizes"  # model_dir/sizes/<W>x<H>/: the same calibrator exported at other working sizes
+ASPECT_POLICIES = ("nearest", "fixed")
+
+
+def graph_files(model_dir: str | Path) -> list[Path]:
+    """The graph files of a calibrator folder: the primary, then each ``sizes/<W>x<H>/`` one."""
+    model_dir = Path(model_dir)
+    return [model_dir / ONNX_NAME] + sorted((model_dir / SIZES_DIR).glob(f"*/{ONNX_NAME}"))
+
+
+def identity_sha256(graph_sha256s: list[str] | tuple[str, ...]) -> str:
+    """What identifies a calibrator: its graph's sha256, or for several working sizes the sha256
+    of their sorted sha256 list (so the same graphs in any order are one calibrator)."""
+    if len(graph_sha256s) == 1:
+        return graph_sha256s[0]
+    return hashlib.sha256("\n".join(sorted(graph_sha256s)).encode()).hexdigest()
+
+
+def _log_aspect(width: int, height: int) -> float:
+    return float(np.log(width / height))
+
+
+class CalibratorSet:
+    """The calibrator of one checkpoint exported at several working sizes, one per aspect ratio.
+
+    ``model_dir`` holds the primary graph (``calibrator.onnx`` + ``manifest.json``, e.g.
+    320×240) and, in ``model_dir/sizes/<W>x<H>/``, the same weights traced at other sizes
+    (``ride export --sizes``): the graph's geometry (the reliability features' max(H, W), the
+    densified prompts' kernel width) is frozen at its traced size, so each size is its own graph.
+    A session runs at the size whose aspect ratio is nearest its frame's (``policy="nearest"``,
+    |log(W/H) − log(w/h)|, ties to the primary), or always at the primary size (``"fixed"``:
+    every frame resized to it, the aspect squeezed). Every graph must come from the same model
+    (the manifests' config hash and weights sha256) with the same anchor slots; ConfigError
+    names the one that does not.
+    """
+
+    def __init__(
+        self,
+        model_dir: str | Path,
+        *,
+        policy: str = "nearest",
+        providers: tuple[str, ...] = ("CPUExecutionProvider",),
+        intra_op_threads: int = 2,
+    ):
+        if policy not in ASPECT_POLICIES:
+            raise ConfigError(f"calibrator aspect policy must be one of {ASPECT_POLICIES}, got {policy!r}")
+        self.model_dir = Path(model_dir)
+        self.policy = policy
+        self.primary = CalibratorRuntime(self.model_dir, providers=providers, intra_op_threads=intra_op_threads)
+        graphs = {self.primary.working_size: self.primary}
+        extra = sorted(p for p in (self.model_dir / SIZES_DIR).glob("*") if p.is_dir())
+
+        def model_of(g: CalibratorRuntime) -> tuple:
+            ck = g.manifest["checkpoint"]
+            return ck.get("config_hash"), ck.get("weights_sha256")
+
+        want = model_of(self.primary)
+        for d in extra:
+            g = CalibratorRuntime(d, providers=providers, intra_op_threads=intra_op_threads)
+            if d.name != f"{g.width}x{g.height}":
+                raise ConfigError(f"{d}: its graph is {g.width}x{g.height}; the folder must be named so")
+            if model_of(g) != want or g.max_anchors != self.primary.max_anchors:
+                got = model_of(g)
+                raise ConfigError(
+                    f"{d}: another model or anchor count than {self.model_dir} (config hash / weights "
+                    f"sha256 {str(got[0])[:12]}… / {str(got[1])[:12]}… vs {str(want[0])[:12]}… / "
+                    f"{str(want[1])[:12]}…, {g.max_anchors} vs {self.primary.max_anchors} anchors)"
+                )
+            if g.working_size in graphs:
+                raise ConfigError(f"{d}: working size {g.width}x{g.height} appears twice in {self.model_dir}")
+            graphs[g.working_size] = g
+        # (W, H) → graph: the primary first, the others by aspect ratio
+        others = sorted((wh for wh in graphs if wh != self.primary.working_size), key=lambda wh: wh[0] / wh[1])
+        self.graphs: dict[tuple[int, int], CalibratorRuntime] = {
+            wh: graphs[wh] for wh in (self.primary.working_size, *others)
+        }
+        self.providers = self.primary.providers
+
+    @property
+    def sizes(self) -> list[tuple[int, int]]:
+        """(W, H) of every graph, the primary first, the others by aspect ratio."""
+        return list(self.graphs)
+
+    def for_frame(self, width: int, height: int) -> CalibratorRuntime:
+        """The graph a session with width×height frames runs (the same for every frame of it)."""
+        if self.policy == "fixed" or len(self.graphs) == 1:
+            return self.primary
+        a = _log_aspect(width, height)
+        # min keeps the first of equals, and the primary is first
+        return min(self.graphs.values(), key=lambda g: round(abs(_log_aspect(*g.working_size) - a), 9))
+
+    def describe(self) -> list[dict[str, Any]]:
+        """Per graph: working size, aspect ratio and graph sha256 (for health, stats and docs)."""
+        return [
+            {"width": w, "height": h, "aspect": round(w / h, 4), "onnx_sha256": g.manifest["onnx_sha256"]}
+            for (w, h), g in self.graphs.items()
+        ]

@@ -296,11 +296,13 @@ class ServedSpatialOnly:
         runtime = inputs.runtime
         if runtime is None:
             raise ConfigError("method 'robust_scale_spatial' needs the runtime (FrameInputs.runtime)")
-        (w, h), (H, W) = runtime.working_size, inputs.image.shape[:2]
+        H, W = inputs.image.shape[:2]
+        calibrator = runtime.calibrator_for(W, H)  # the session's graph (CalibratorSet.for_frame)
+        w, h = calibrator.working_size
         small = cv2.resize(inputs.image, (w, h), interpolation=cv2.INTER_AREA)
         P, floor = prior_to_working(inputs.prior.prior, inputs.prior.floor_mask, w, h)
         uv = anchors_to_working(inputs.uv, W, H, w, h)
-        cal, _ = runtime.calibrator.step(small, P, floor, uv, inputs.z, None, runtime.calibrator.init_state())
+        cal, _ = calibrator.step(small, P, floor, uv, inputs.z, None, calibrator.init_state())
         field = SimpleNamespace(
             initialised=cal.initialised and cal.obs_valid,
             alpha_global=cal.alpha_global,
@@ -413,7 +415,7 @@ class _ServedFront:
             self.K,
             res.T_cw,
             served=res,
-            working_size=self.runtime.working_size,
+            working_size=self.runtime.working_size_for(image.shape[1], image.shape[0]),
             runtime=self.runtime,
         )
         return inputs, depth_gt, rgbd, info
@@ -594,6 +596,8 @@ def served_record(runtime: Runtime, prior_spec: str) -> dict:
         "prior_resolved": resolve_prior_spec(prior_spec),
         "prior_kind": runtime.prior.kind,
         "calibrator_working_size": list(runtime.working_size),
+        "calibrator_sizes": [list(wh) for wh in runtime.calibrators.sizes],
+        "calibrator_aspect": runtime.calibrators.policy,
         "pipeline_config": asdict(runtime.config),
         "identity": identity.to_dict() if identity is not None else None,
     }

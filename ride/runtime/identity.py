@@ -35,7 +35,7 @@ _XFEAT_TORCH_WEIGHTS = {"xfeat_mnn_torch": ("xfeat.pt",), "xfeat_lighterglue": (
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class CalibratorIdentity:
-    sha256: str  # of calibrator.onnx
+    sha256: str  # of calibrator.onnx (one working size), else of its set's graph hashes (CalibratorSet)
     manifest_version: int  # manifest.json format_version
 
 
@@ -167,12 +167,17 @@ def identify(
     matcher: Any,
     calibrator_onnx: Path,
     calibrator_manifest: dict,
+    calibrator_graphs: tuple[str, ...] = (),
 ) -> ServedIdentity:
-    """The identity of a runtime's loaded parts (``Runtime.__init__`` calls this once)."""
+    """The identity of a runtime's loaded parts (``Runtime.__init__`` calls this once).
+    ``calibrator_graphs``: the sha256 of every graph of a calibrator exported at several working
+    sizes; with more than one, the calibrator's identity is the sha256 of their sorted list
+    (``ride.calibrate.calibrator.identity_sha256``)."""
+    from ride.calibrate.calibrator import identity_sha256
+
+    sha = identity_sha256(calibrator_graphs) if len(calibrator_graphs) > 1 else file_sha256(calibrator_onnx)
     return ServedIdentity(
-        calibrator=CalibratorIdentity(
-            sha256=file_sha256(calibrator_onnx), manifest_version=int(calibrator_manifest["format_version"])
-        ),
+        calibrator=CalibratorIdentity(sha256=sha, manifest_version=int(calibrator_manifest["format_version"])),
         prior=_prior_identity(prior_spec, prior),
         matcher=_matcher_identity(matcher),
         maps=tuple(MapIdentity(map_id=k, sha256=map_sha256(g), n_gaussians=len(g)) for k, g in sorted(maps.items())),

@@ -32,7 +32,7 @@ import numpy as np
 
 from ride.calibrate.calibrator import ONNX_NAME as CALIBRATOR_ONNX
 from ride.calibrate.calibrator import STATE_FIELDS as CALIBRATOR_STATE_FIELDS
-from ride.calibrate.calibrator import CalibratorRuntime
+from ride.calibrate.calibrator import CalibratorRuntime, CalibratorSet
 from ride.errors import InvalidInputError, quoted
 from ride.flow import FlowConfig, FlowResult, compute_flow, detect_cut
 from ride.geometry import invert_pose
@@ -132,6 +132,7 @@ class Runtime:
         providers: tuple[str, ...] = ("CPUExecutionProvider",),
         threads: int = 2,
         prior_qdq: str = "float",
+        calibrator_aspect: str = "nearest",
     ):
         # Without maps the runtime cannot relocalize: every frame must bring its anchors (evaluation
         # with depth-sensor anchors, or a robot whose own localizer supplies them).
@@ -148,7 +149,12 @@ class Runtime:
             config.matcher if config.matcher.onnx_threads is not None else replace(config.matcher, onnx_threads=threads)
         )
         self.matcher = make_matcher(matcher, mcfg)
-        self.calibrator = CalibratorRuntime(calibrator_dir, providers=providers, intra_op_threads=threads)
+        # the calibrator at every working size it was exported at; a session runs the one nearest
+        # its frame's aspect ratio (``calibrator_aspect``: nearest | fixed = always the primary)
+        self.calibrators = CalibratorSet(
+            calibrator_dir, policy=calibrator_aspect, providers=providers, intra_op_threads=threads
+        )
+        self.calibrator = self.calibrators.primary
         # what this runtime serves, by content hash: reported by the service, written into every snapshot
         self.identity: ServedIdentity = identify(
             maps=self.maps,
@@ -157,8 +163,9 @@ class Runtime:
             matcher=self.matcher,
             calibrator_onnx=self.calibrator.model_dir / CALIBRATOR_ONNX,
             calibrator_manifest=self.calibrator.manifest,
+            calibrator_graphs=tuple(g.manifest["onnx_sha256"] for g in self.calibrators.graphs.values()),
         )
-        self.working_size = self.calibrator.working_size  # (W, H)
+        self.working_size = self.calibrator.working_size  # (W, H) of the primary graph
         # two workers: a frame's prior and its flow run beside each other and beside that frame's
         # relocalization or tracking (numba, OpenCV and onnxruntime release the GIL); shared by all
         # sessions, each step waits for its own jobs
@@ -212,7 +219,7 @@ class Runtime:
             height=height,
             identity=self.identity.for_session(map_id),
             prior_state=self.prior.init_state(),
-            calibrator=self.calibrator.init_state(),
+            calibrator=self.calibrator_for(width, height).init_state(),
             since_reloc=int(reloc_phase) % self.config.tracking.reloc_interval,  # held until the first refined pose
             distortion_model=distortion_model if D is not None else "",
             distortion=D,
@@ -232,7 +239,8 @@ class Runtime:
         min_side = MIN_MATCH_SIDE_PX if state.map_id is not None else MIN_IMAGE_SIDE_PX
         validate_frame_size(state.width, state.height, "session state frame", min_side_px=min_side)
         validate_K(state.K, state.width, state.height)
-        Wc, Hc = self.working_size
+        calibrator = self.calibrator_for(state.width, state.height)
+        Wc, Hc = calibrator.working_size
         if state.prev_image is not None and (
             state.prev_image.dtype != np.uint8 or state.prev_image.shape != (Hc, Wc, 3)
         ):
@@ -241,7 +249,7 @@ class Runtime:
                 f"working size needs uint8 {(Hc, Wc, 3)}"
             )
         if state.calibrator is not None:
-            want = self.calibrator.init_state()
+            want = calibrator.init_state()
             got = {f: getattr(state.calibrator, f).shape for f in CALIBRATOR_STATE_FIELDS}
             need = {f: getattr(want, f).shape for f in CALIBRATOR_STATE_FIELDS}
             if got != need:
@@ -249,6 +257,14 @@ class Runtime:
                     f"session state calibrator arrays are {got}; this runtime's calibrator needs {need}"
                 )
         return state
+
+    def calibrator_for(self, width: int, height: int) -> CalibratorRuntime:
+        """The calibrator graph of a session with width×height frames (``CalibratorSet.for_frame``)."""
+        return self.calibrators.for_frame(width, height)
+
+    def working_size_for(self, width: int, height: int) -> tuple[int, int]:
+        """(W, H) the calibrator of a session with width×height frames works at."""
+        return self.calibrator_for(width, height).working_size
 
     def rectifier(self, state: SessionState) -> Rectifier:
         """The undistortion of a session's camera (its K, distortion model and coefficients) to the
@@ -337,7 +353,8 @@ def step(
     def cpu_since(c0: float) -> float:
         return (time.process_time() - c0) * 1e3
 
-    Wc, Hc = runtime.working_size
+    calibrator = runtime.calibrator_for(state.width, state.height)
+    Wc, Hc = calibrator.working_size
     small = cv2.resize(image, (Wc, Hc), interpolation=cv2.INTER_AREA)
 
     def run_prior(T_cw: np.ndarray) -> tuple:
@@ -383,9 +400,7 @@ def step(
     t0, c0 = time.perf_counter(), time.process_time()
     P_small, floor_small = prior_to_working(prior_out.prior, prior_out.floor_mask, Wc, Hc)
     uv_small = anchors_to_working(calib_anchors.uv, state.width, state.height, Wc, Hc)
-    cal, cal_state = runtime.calibrator.step(
-        small, P_small, floor_small, uv_small, calib_anchors.z, flow, state.calibrator
-    )
+    cal, cal_state = calibrator.step(small, P_small, floor_small, uv_small, calib_anchors.z, flow, state.calibrator)
     depth, valid = apply_field(prior_out.prior, prior_out.floor_mask, cal, state.width, state.height)
     timings["calibrator"] = (time.perf_counter() - t0) * 1e3
     timings["total"] = (time.perf_counter() - t_start) * 1e3

@@ -77,7 +77,8 @@ def exported(model, tmp_path_factory) -> tuple[Path, dict, Path]:
     ck = save_checkpoint(make_checkpoint(model, TrainConfig(), stage=3, metrics=METRICS), root / "calibrator.pt")
     out = root / "onnx"
     torch.set_num_threads(1)
-    assert main(["--checkpoint", str(ck), "--out", str(out)]) == 0
+    # one size: tests/export/test_calibrator_set.py covers the default's several
+    assert main(["--checkpoint", str(ck), "--out", str(out), "--sizes", "320x240"]) == 0
     return out, json.loads((out / MANIFEST_NAME).read_text()), ck
 
 

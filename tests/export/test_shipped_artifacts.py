@@ -7,30 +7,44 @@ import json
 from pathlib import Path
 
 import onnx
+import pytest
 import torch
 
-from export.calibrator import measure_parity, parity_failures
+from export.calibrator import DEFAULT_SIZES, measure_parity, parity_failures, weights_sha256
 from models.train import load_checkpoint, read_checkpoint
-from ride.calibrate.calibrator import CalibratorRuntime
+from ride.calibrate.calibrator import SIZES_DIR, CalibratorRuntime, CalibratorSet
 from ride.runtime.pipeline import PACKAGED_CALIBRATOR
 
 CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "ride_calibrator.pt"
 
 
-def test_manifest_names_the_shipped_checkpoint():
-    m = json.loads((PACKAGED_CALIBRATOR / "manifest.json").read_text())
+def _folder(size: tuple[int, int]) -> Path:
+    return PACKAGED_CALIBRATOR if size == DEFAULT_SIZES[0] else PACKAGED_CALIBRATOR / SIZES_DIR / f"{size[0]}x{size[1]}"
+
+
+def test_the_shipped_calibrator_has_every_default_working_size():
+    assert CalibratorSet(PACKAGED_CALIBRATOR, intra_op_threads=1).sizes == list(DEFAULT_SIZES)
+
+
+@pytest.mark.parametrize("size", DEFAULT_SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_manifest_names_the_shipped_checkpoint(size):
+    m = json.loads((_folder(size) / "manifest.json").read_text())
     ck = read_checkpoint(CHECKPOINT)
     assert m["checkpoint"]["config_hash"] == ck["config_hash"] and m["checkpoint"]["stage"] == ck["stage"] == 3
     assert m["checkpoint"]["metrics"] == json.loads(json.dumps(ck["metrics"]))
-    onnx_bytes = (PACKAGED_CALIBRATOR / "calibrator.onnx").read_bytes()
+    assert m["checkpoint"]["weights_sha256"] == weights_sha256(load_checkpoint(CHECKPOINT))
+    assert m["checkpoint"]["path"] == "models/checkpoints/ride_calibrator.pt"
+    assert (m["working_size"]["width"], m["working_size"]["height"]) == size
+    onnx_bytes = (_folder(size) / "calibrator.onnx").read_bytes()
     assert hashlib.sha256(onnx_bytes).hexdigest() == m["onnx_sha256"]
     onnx.checker.check_model(onnx.load_from_string(onnx_bytes))
 
 
-def test_shipped_graph_matches_the_shipped_checkpoint():
+@pytest.mark.parametrize("size", DEFAULT_SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_shipped_graph_matches_the_shipped_checkpoint(size):
     torch.manual_seed(0)
     model = load_checkpoint(CHECKPOINT)
-    rt = CalibratorRuntime(PACKAGED_CALIBRATOR, intra_op_threads=1)
+    rt = CalibratorRuntime(_folder(size), intra_op_threads=1)
     diffs = measure_parity(model, rt._session, rt.height, rt.width, rt.max_anchors, seed=7)
     bad = parity_failures(diffs["random"]) + parity_failures(diffs["chain"])
     assert not bad, bad

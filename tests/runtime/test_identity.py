@@ -14,7 +14,7 @@ import numpy as np
 import onnx
 import pytest
 
-from ride.calibrate.calibrator import MANIFEST_NAME, ONNX_NAME
+from ride.calibrate.calibrator import MANIFEST_NAME, ONNX_NAME, graph_files, identity_sha256
 from ride.data.sequence import Sequence
 from ride.errors import IdentityMismatchError, InvalidInputError
 from ride.eval.reloc_eval import perturb_pose
@@ -96,7 +96,10 @@ def _short(sha: str) -> str:
 class TestServedIdentity:
     def test_names_every_artifact_by_its_file_hash(self, runtime, gmap):
         ident = runtime.identity
-        assert ident.calibrator.sha256 == file_sha256(PACKAGED_CALIBRATOR / ONNX_NAME)
+        # every working size's graph (ride.calibrate.calibrator.identity_sha256)
+        graphs = [file_sha256(p) for p in graph_files(PACKAGED_CALIBRATOR)]
+        assert len(graphs) == len(runtime.calibrators.sizes) >= 1
+        assert ident.calibrator.sha256 == identity_sha256(graphs)
         assert ident.calibrator.manifest_version == runtime.calibrator.manifest["format_version"] == 1
         assert (ident.prior.spec, ident.prior.kind, ident.prior.sha256) == ("map", "map", None)
         assert ident.matcher.name == "xfeat_mnn" and ident.matcher.library is None
