@@ -107,10 +107,14 @@ def make_low_res_prior(size: int, out_dir: Path) -> Path:
     return path
 
 
-def eval_command(variant_dir: Path, map_path: str, json_path: Path, prior: str | None) -> list[str]:
+def eval_command(
+    variant_dir: Path, map_path: str, json_path: Path, prior: str | None, sets: tuple[str, ...] = ()
+) -> list[str]:
     cmd = [str(ROOT / ".venv/bin/ride"), "eval", str(variant_dir), "--map", map_path, "--anchors", "reloc"]
     if prior:
         cmd += ["--prior", prior]
+    for kv in sets:
+        cmd += ["--set", kv]
     return cmd + ["--quiet", "--json", str(json_path)]
 
 
@@ -121,11 +125,26 @@ def _rel(p: Path) -> str:
         return str(p)
 
 
-def run_grid(rows: list[dict], seq: str, map_path: str, cache: Path, dry_run: bool = False) -> None:
-    (cache / "json").mkdir(parents=True, exist_ok=True)
+def json_dir(cache: Path, label: str | None) -> Path:
+    """Where a run's per-variant JSON go: ``cache/json`` (the default configuration) or
+    ``cache/json_<label>`` (a run with ``--set`` changes, e.g. a candidate calibrator)."""
+    return cache / ("json" if not label else f"json_{label}")
+
+
+def run_grid(
+    rows: list[dict],
+    seq: str,
+    map_path: str,
+    cache: Path,
+    dry_run: bool = False,
+    sets: tuple[str, ...] = (),
+    label: str | None = None,
+) -> None:
+    jdir = json_dir(cache, label)
+    jdir.mkdir(parents=True, exist_ok=True)
     (cache / "logs").mkdir(parents=True, exist_ok=True)
     for r in rows:
-        out = cache / "json" / f"{r['name']}.json"
+        out = jdir / f"{r['name']}.json"
         if out.is_file():
             print(f"[stress] {r['name']}: done ({_rel(out)})", flush=True)
             continue
@@ -133,14 +152,14 @@ def run_grid(rows: list[dict], seq: str, map_path: str, cache: Path, dry_run: bo
         prior = None
         if r["prior"]:
             prior = "onnx:" + _rel(make_low_res_prior(r["prior"], cache / "prior"))
-        cmd = eval_command(Path(_rel(folder)), map_path, Path(_rel(out)), prior)
+        cmd = eval_command(Path(_rel(folder)), map_path, Path(_rel(out)), prior, sets)
         print(f"[stress] {r['name']}: {shlex.join(cmd)}", flush=True)
         if dry_run:
             continue
         write_variant(seq, folder, every=r["every"], aspect=None if r["aspect"] == "4:3" else r["aspect"])
         t0 = time.monotonic()
         tmp = out.with_suffix(".json.part")
-        with open(cache / "logs" / f"{r['name']}.log", "w") as log:
+        with open(cache / "logs" / f"{r['name']}{'_' + label if label else ''}.log", "w") as log:
             rc = subprocess.run(cmd[:-1] + [str(tmp)], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode
         if rc != 0:
             print(f"[stress] {r['name']}: ride eval exited {rc} (log {cache}/logs/{r['name']}.log)", flush=True)
@@ -149,10 +168,12 @@ def run_grid(rows: list[dict], seq: str, map_path: str, cache: Path, dry_run: bo
         print(f"[stress] {r['name']}: {time.monotonic() - t0:.0f} s", flush=True)
 
 
-def summarize(rows: list[dict], cache: Path, map_path: str) -> list[dict]:
+def summarize(
+    rows: list[dict], cache: Path, map_path: str, sets: tuple[str, ...] = (), label: str | None = None
+) -> list[dict]:
     table = []
     for r in rows:
-        out = cache / "json" / f"{r['name']}.json"
+        out = json_dir(cache, label) / f"{r['name']}.json"
         if not out.is_file():
             continue
         res = json.loads(out.read_text())
@@ -177,7 +198,11 @@ def summarize(rows: list[dict], cache: Path, map_path: str) -> list[dict]:
                 "ride": ride,
                 "best_baseline": best,
                 "ride_at_least_as_good": ok,
-                "command": shlex.join([".venv/bin/python", "benchmarks/stress.py", "--only", r["name"]]),
+                "command": shlex.join(
+                    [".venv/bin/python", "benchmarks/stress.py", "--only", r["name"]]
+                    + [x for kv in sets for x in ("--set", kv)]
+                    + (["--label", label] if label else [])
+                ),
                 "eval_command": shlex.join(
                     [".venv/bin/ride"]
                     + eval_command(
@@ -185,6 +210,7 @@ def summarize(rows: list[dict], cache: Path, map_path: str) -> list[dict]:
                         map_path,
                         Path(_rel(out)),
                         None if prior == "fastdepth" else prior,
+                        sets,
                     )[1:]
                 ),
                 "variant_record": {k: var[k] for k in ("spec", "window", "camera", "n_frames")},
@@ -234,6 +260,15 @@ def main() -> int:
     ap.add_argument("--worse-prior-size", type=int, default=WORSE_PRIOR_SIZE, help="0 = no worse-prior variant")
     ap.add_argument("--only", help="comma list of variant names or globs (icl_e1_*): run only those")
     ap.add_argument("--json", help="the summary (default docs/results/stress_TAG.json; '' = none)")
+    ap.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="passed to every ride eval (e.g. pipeline.calibrator_dir=DIR); use with --label",
+    )
+    ap.add_argument("--label", help="per-variant JSON in CACHE/json_LABEL (a run with --set changes)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     ap.add_argument("--table-only", action="store_true", help="run nothing; the table of what finished")
     ap.add_argument("--markdown", action="store_true", help="print the table as markdown")
@@ -245,9 +280,13 @@ def main() -> int:
     if not todo:
         print(f"--only {a.only!r} matches none of {[r['name'] for r in rows]}", file=sys.stderr)
         return 2
+    if a.sets and not a.label:
+        print("--set changes the configuration: give the run a --label", file=sys.stderr)
+        return 2
+    sets = tuple(a.sets)
     if not a.table_only:
-        run_grid(todo, a.seq, a.map, cache, a.dry_run)
-    table = summarize(rows, cache, a.map)  # every finished variant of the grid, not only --only's
+        run_grid(todo, a.seq, a.map, cache, a.dry_run, sets, a.label)
+    table = summarize(rows, cache, a.map, sets, a.label)  # every finished variant of the grid, not only --only's
     print(format_table(table, a.markdown))
     missing = [r["name"] for r in rows if r["name"] not in {t["variant"] for t in table}]
     if missing:
@@ -258,6 +297,7 @@ def main() -> int:
             "source": a.seq,
             "map": a.map,
             "baselines": list(BASELINE_METHODS),
+            "set": list(sets),
             "comparison": "per metric, RIDE against the best baseline on that metric: AbsRel lower, δ1 higher, "
             "TGE lower; at least as good = ties count",
             "variants_missing": missing,

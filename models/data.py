@@ -463,6 +463,61 @@ PRIOR_CACHE_VERSION = 2
 TGM_CORRESPONDENCES = ("flow", "reference")
 
 
+@dataclass(frozen=True, slots=True)
+class WorldSpec:
+    """One training world's camera and motion (``WorldSpread.draw``)."""
+
+    width: int
+    height: int
+    route: str  # ride.synth.route.ROUTE_STYLES
+    fps: float
+    focal_px_at_640: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WorldSpread:
+    """How the generated worlds differ from one another, drawn once per scene seed: the frame
+    size (hence aspect ratio; a calibrator working size, so no world is resized to train),
+    how the camera is carried (robot or head-mounted), the frame rate (the motion between
+    frames) and the focal length (another camera). The default is no spread: every world at
+    the TrainConfig size on the robot route at 15 Hz with a 525 px focal length at 640 px."""
+
+    sizes: tuple[tuple[int, int], ...] | None = None  # (W, H) choices; None = (TrainConfig.width, height)
+    head_share: float = 0.0  # share of worlds on the head-mounted route
+    fps: tuple[float, float] = (15.0, 15.0)  # uniform range, Hz
+    focal_px_at_640: tuple[float, float] = (525.0, 525.0)  # uniform range, px at 640 px width
+    seed: int = 0  # mixed with the scene seed
+
+    def __post_init__(self) -> None:
+        if self.sizes is not None:
+            if not self.sizes or any(
+                len(wh) != 2 or any(not isinstance(v, int) or v < IMAGE_MULTIPLE or v % IMAGE_MULTIPLE for v in wh)
+                for wh in self.sizes
+            ):
+                raise ConfigError(
+                    f"spread.sizes must be (W, H) pairs in multiples of {IMAGE_MULTIPLE}, got {self.sizes!r}"
+                )
+        if not 0.0 <= self.head_share <= 1.0:
+            raise ConfigError(f"spread.head_share must be in [0, 1], got {self.head_share!r}")
+        for name in ("fps", "focal_px_at_640"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ConfigError(f"spread.{name} must be a range 0 < lo <= hi, got {(lo, hi)!r}")
+
+    def draw(self, scene_seed: int, width: int, height: int) -> WorldSpec:
+        """The world of ``scene_seed`` (the same for every run with this spread)."""
+        sizes = self.sizes or ((width, height),)
+        rng = np.random.default_rng([int(scene_seed), 0x5EED, int(self.seed)])
+        k = int(rng.integers(len(sizes)))
+        head = bool(rng.random() < self.head_share)
+        fps = float(rng.uniform(*self.fps)) if self.fps[1] > self.fps[0] else float(self.fps[0])
+        lo, hi = self.focal_px_at_640
+        focal = float(rng.uniform(lo, hi)) if hi > lo else float(lo)
+        return WorldSpec(
+            int(sizes[k][0]), int(sizes[k][1]), "head" if head else "robot", round(fps, 3), round(focal, 2)
+        )
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PriorMixConfig:
     """Which prior backend a clip uses ("train on a mixture of them"); one backend per clip."""
@@ -685,6 +740,8 @@ class ClipDataset(torch.utils.data.Dataset):
 
 
 __all__ = [
+    "WorldSpec",
+    "WorldSpread",
     "AnchorProtocolConfig",
     "AnchorSample",
     "CHUNK_KINDS",

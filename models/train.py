@@ -38,6 +38,7 @@ from models.data import (
     ClipConfig,
     ClipDataset,
     PriorMixConfig,
+    WorldSpread,
     clip_step_inputs,
     split_seeds,
 )
@@ -81,6 +82,7 @@ class TrainConfig:
     weight_decay: float = 1e-2
     weights: LossWeights = field(default_factory=LossWeights)
     priors: PriorMixConfig = field(default_factory=PriorMixConfig)
+    spread: WorldSpread = field(default_factory=WorldSpread)  # how the generated worlds differ
     model: CalibratorConfig = field(default_factory=CalibratorConfig)
     checkpoint_every: int = 50  # steps between resume checkpoints
     val_max_batches: int = 8
@@ -154,6 +156,11 @@ CALIBRATOR_KEYS_ADDED = {
 }  # its dead zone
 
 
+# Keys added to TrainConfig after checkpoints had been written without them, with the value
+# those runs had.
+TRAIN_KEYS_ADDED = {"spread": asdict(WorldSpread())}
+
+
 def _with_added_keys(config: dict) -> dict:
     """A stored calibrator config with the ``CALIBRATOR_KEYS_ADDED`` it lacks filled in."""
     return {**{k: v for k, v in CALIBRATOR_KEYS_ADDED.items() if k not in config}, **config}
@@ -166,10 +173,12 @@ def _rebuild(cls, d: dict, what: str):
         raise ConfigError(f"{what}: expected a mapping, got {type(d).__name__}")
     if cls is CalibratorConfig:
         d = _with_added_keys(d)
+    if cls is TrainConfig:
+        d = {**{k: v for k, v in TRAIN_KEYS_ADDED.items() if k not in d}, **d}
     names = {f.name for f in fields(cls)}
     if set(d) != names:
         raise ConfigError(f"{what}: unknown keys {sorted(set(d) - names)}, missing keys {sorted(names - set(d))}")
-    nested = {"weights": LossWeights, "priors": PriorMixConfig, "model": CalibratorConfig}
+    nested = {"weights": LossWeights, "priors": PriorMixConfig, "model": CalibratorConfig, "spread": WorldSpread}
     kw = {
         k: (_rebuild(nested[k], v, f"{what}.{k}") if k in nested and cls is TrainConfig else _tuples(v))
         for k, v in d.items()
@@ -332,7 +341,9 @@ def derive_checkpoint(path: str | Path, out: str | Path, **override) -> Path:
 
 def sequence_roots(config: TrainConfig, *, generate: bool = True) -> dict[str, list[Path]]:
     """{"train", "val"} → sequence folders ``data_root/seed_<s>``; missing ones are generated
-    with ``ride.synth.generate_sequence`` when ``generate``. Test seeds are not touched."""
+    with ``ride.synth.generate_sequence`` when ``generate``, each with its world drawn from
+    ``config.spread``. A folder made with another world (size, route, frame rate, focal length)
+    is refused. Test seeds are not touched."""
     from ride.synth import generate_sequence
 
     splits = split_seeds(config.n_seeds, config.split_fractions, shuffle_seed=config.split_shuffle_seed)
@@ -342,22 +353,57 @@ def sequence_roots(config: TrainConfig, *, generate: bool = True) -> dict[str, l
         paths = []
         for s in tqdm(splits[name], desc=f"sequences ({name})", leave=False, disable=not generate):
             p = root / f"seed_{s}"
+            world = config.spread.draw(s, config.width, config.height)
             if not (p / "synth.json").is_file():
                 if not generate:
                     raise ConfigError(f"training sequence {p} is missing")
-                log.info("generating %s", p)
+                log.info("generating %s (%s)", p, world)
                 generate_sequence(
                     s,
                     p,
                     n_frames=config.n_frames,
-                    width=config.width,
-                    height=config.height,
+                    width=world.width,
+                    height=world.height,
+                    fps=world.fps,
+                    route=world.route,
+                    focal_px_at_640=world.focal_px_at_640,
                     n_gaussians=config.n_gaussians,
                     progress=False,
                 )
+            _check_world(p, world, config.n_frames)
             paths.append(p)
         out[name] = paths
     return out
+
+
+def _check_world(path: Path, world, n_frames: int) -> None:
+    """The generated folder is the world the config asks for (ConfigError naming what differs)."""
+    meta = json.loads((path / "synth.json").read_text())
+    cfg = meta.get("config", {})
+    have = {
+        "width": cfg.get("width"),
+        "height": cfg.get("height"),
+        "fps": cfg.get("fps"),
+        "focal_px_at_640": cfg.get("focal_px_at_640"),
+        "n_frames": cfg.get("n_frames"),
+    }
+    want = {
+        "width": world.width,
+        "height": world.height,
+        "fps": world.fps,
+        "focal_px_at_640": world.focal_px_at_640,
+        "n_frames": n_frames,
+    }
+    diff = {k: (have[k], want[k]) for k in want if have[k] is not None and have[k] != want[k]}
+    from ride.synth.route import ROUTE_STYLES
+
+    if "route" in cfg and _tuples(cfg["route"]) != _tuples(_jsonable(asdict(ROUTE_STYLES[world.route]))):
+        diff["route"] = ("another route style", world.route)
+    if diff:
+        raise ConfigError(
+            f"training sequence {path} was generated with another world ({diff}: have, want); "
+            "use another data root or remove it"
+        )
 
 
 def make_dataset(stage: int, roots: list[Path], config: TrainConfig, *, seed: int, cases: bool = True) -> ClipDataset:
@@ -383,10 +429,22 @@ def epoch_batches(
     Stage 3: groups of ``batch_size_stage3`` sequences walked chunk by chunk in order; reset is
     True on each group's first chunk (a route boundary)."""
     rng = np.random.default_rng([config.seed if seed is None else seed, stage, epoch])
+    # a batch holds one frame size: worlds of several sizes (TrainConfig.spread) are batched per
+    # size; with one size this is the plain shuffled split
+    size_of = [(q.camera.width, q.camera.height) for q in ds.seqs]
+    sizes = sorted(set(size_of))
     if stage != 3:
         order = rng.permutation(len(ds)) if shuffle else np.arange(len(ds))
         B = config.batch_size
-        out = [([int(i) for i in order[k : k + B]], True) for k in range(0, len(order), B)]
+        if len(sizes) == 1:
+            out = [([int(i) for i in order[k : k + B]], True) for k in range(0, len(order), B)]
+        else:
+            out = []
+            for wh in sizes:
+                mine = [int(i) for i in order if size_of[ds.index[i][0]] == wh]
+                out += [(mine[k : k + B], True) for k in range(0, len(mine), B)]
+            if shuffle:
+                out = [out[i] for i in rng.permutation(len(out))]
     else:
         by_seq: dict[int, list[int]] = {}
         for i, (si, end) in enumerate(ds.index):
@@ -394,9 +452,14 @@ def epoch_batches(
         seqs = sorted(by_seq)
         seqs = [seqs[i] for i in rng.permutation(len(seqs))] if shuffle else seqs
         B = config.batch_size_stage3
+        groups = []
+        for wh in sizes:  # in shuffled order within each size; one size: the shuffled list itself
+            mine = [q for q in seqs if size_of[q] == wh]
+            groups += [mine[g : g + B] for g in range(0, len(mine), B)]
+        if len(sizes) > 1 and shuffle:
+            groups = [groups[i] for i in rng.permutation(len(groups))]
         out = []
-        for g in range(0, len(seqs), B):
-            group = seqs[g : g + B]
+        for group in groups:
             chains = [[i for _, i in sorted(by_seq[s])] for s in group]
             n = min(len(c) for c in chains)
             out += [([c[k] for c in chains], k == 0) for k in range(n)]
@@ -799,6 +862,9 @@ def train(
             else:
                 if s > 1:
                     log.warning("stage %d starts without a stage-%d checkpoint (%s)", s, s - 1, prev)
+                # the initial weights are a function of config.seed alone (torch seeds a fresh
+                # process at random), so a rerun from scratch repeats the run
+                torch.manual_seed(config.seed)
                 model = RideCalibrator(config.model)
         result["stages"][s] = train_stage(s, model, config, out_dir, roots, resume=resume)
         result["checkpoint"] = result["stages"][s]["checkpoint"]
@@ -831,7 +897,21 @@ def main_train(argv: list[str] | None = None) -> int:
     """``ride train --stage 1|2|3|all --data DIR --out DIR [--resume]`` (plus sizing options)."""
     p = argparse.ArgumentParser(prog="ride train", description="Staged training of the RIDE calibrator")
     p.add_argument("--stage", default="all", choices=["1", "2", "3", "all"])
-    p.add_argument("--data", required=True, help="training data root (ride synth sequences seed_<s>/)")
+    p.add_argument(
+        "--recipe",
+        default=None,
+        metavar="TOML",
+        help="run a whole recipe (models/recipes/ride_calibrator.toml is the shipped calibrator's): "
+        "every step, then OUT/calibrator.pt with the recipe recorded in it",
+    )
+    p.add_argument(
+        "--ship",
+        action="store_true",
+        help="with --recipe: install the result as the shipped calibrator (models/checkpoints/"
+        "ride_calibrator.pt and its train log, the ONNX graphs in ride/artifacts/calibrator at every "
+        "working size; needs the export extra)",
+    )
+    p.add_argument("--data", default=None, help="training data root (ride synth sequences seed_<s>/)")
     p.add_argument("--out", required=True, help="output folder (checkpoints, train_log.json)")
     p.add_argument("--resume", action="store_true")
     defaults = {f.name: f.default for f in fields(TrainConfig)}  # slots: no class-level defaults
@@ -893,6 +973,21 @@ def main_train(argv: list[str] | None = None) -> int:
     )
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if a.recipe:
+        from models.recipe import load_recipe, run_recipe
+
+        r = run_recipe(load_recipe(a.recipe), a.out, data_root=a.data, resume=a.resume)
+        log.info("done: %s", r["checkpoint"])
+        if a.ship:
+            from models.recipe import ship
+
+            for path in ship(r):
+                log.info("shipped %s", path)
+        return 0
+    if a.data is None:
+        p.error("--data is required (unless --recipe)")
+    if a.ship:
+        p.error("--ship needs --recipe (the shipped calibrator is a recipe's)")
     kw: dict = {"data_root": a.data, "n_seeds": a.n_seeds, "n_frames": a.n_frames, "steps_per_epoch": a.steps_per_epoch}
     if a.epochs:
         kw["epochs"] = tuple(a.epochs)

@@ -227,6 +227,7 @@ def generate_sequence(
     fps: float = 15.0,
     n_gaussians: int = 300_000,
     route: str = "robot",
+    focal_px_at_640: float = 525.0,
     progress: bool = True,
 ) -> Path:
     """Generate the synthetic sequence of ``seed`` into ``out_dir`` and return its path.
@@ -235,10 +236,17 @@ def generate_sequence(
     full world incl. moving objects, groundtruth.txt camera-to-world, camera.json), ``map.ply``
     (the degraded static map) and ``synth.json`` (version, seed, config, counts, objects).
     ``route``: how the camera is carried (``ride.synth.route.ROUTE_STYLES``: robot, head).
+    ``focal_px_at_640``: the focal length in pixels at 640 px width (scaled with ``width``).
     """
     if route not in ROUTE_STYLES:
         raise ConfigError(f"unknown route style {route!r}; one of {sorted(ROUTE_STYLES)}")
     cfg = SynthConfig(
-        n_frames=n_frames, width=width, height=height, fps=fps, n_gaussians=n_gaussians, route=ROUTE_STYLES[route]
+        n_frames=n_frames,
+        width=width,
+        height=height,
+        fps=fps,
+        n_gaussians=n_gaussians,
+        route=ROUTE_STYLES[route],
+        focal_px_at_640=focal_px_at_640,
     )
     return write_sequence(build_scene(seed, cfg), out_dir, progress=progress)
