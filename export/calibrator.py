@@ -92,7 +92,9 @@ TOLERANCES: dict[str, tuple[float, float]] = {
     "eta": _UNIT_TOL,
     "gate": _UNIT_TOL,
     "state_out_alpha_global": _NEPER_TOL,
-    "state_out_hidden": _UNIT_TOL,
+    # the GRU state compounds float32 summation-order differences frame over frame: up to 1.04e-5
+    # after the 10-frame chain with some trained weights (tanh units), 10x below this bound
+    "state_out_hidden": (0.0, 1e-4),
     "state_out_depth_prev": (1e-4, 1e-5),  # (share, share · mean log D): log depth of order 1 nepers
     "state_out_g_prev": (1e-4, 1e-6),  # GAP(F¹): unbounded ReLU features of order 0.1–1
 }

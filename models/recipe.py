@@ -200,6 +200,12 @@ def run_recipe(
         final = d / f"stage{step.stage}.pt"
         t0 = time.perf_counter()
         if resume and final.is_file() and not (d / "resume.pt").is_file():
+            stored = read_checkpoint(final)["train_config"]
+            if _jsonable(stored) != _jsonable(asdict(cfg)):
+                raise ConfigError(
+                    f"recipe step {k + 1}: {final} was trained with another configuration than this "
+                    "recipe's; resume only the run that made it, or start in another folder"
+                )
             log.info("recipe step %d (stage %d): done, kept", k + 1, step.stage)
         else:
             if d.exists() and not resume:

@@ -363,12 +363,13 @@ def version_report() -> str:
 
     lines = [f"ride {_version()} ({DISTRIBUTION})"]
     graphs = [p for p in graph_files(ARTIFACTS / "calibrator") if p.is_file()]
-    if graphs:  # the identity of the calibrator at all its working sizes, as the runtime reports it
-        sizes = f" + {len(graphs) - 1} sizes" if len(graphs) > 1 else ""
+    # the primary graph (what a default runtime identifies itself by); with every working size
+    # (pipeline.calibrator_aspect = nearest) the identity covers all of them
+    lines.append(f"{'calibrator':<11}calibrator.onnx  sha256 {file_sha256(graphs[0])[:12] if graphs else 'missing'}")
+    if len(graphs) > 1:
+        sizes = ", ".join(p.parent.name for p in graphs[1:])
         digest = identity_sha256([file_sha256(p) for p in graphs])[:12]
-        lines.append(f"{'calibrator':<11}calibrator.onnx{sizes}  sha256 {digest}")
-    else:
-        lines.append(f"{'calibrator':<11}calibrator.onnx  sha256 missing")
+        lines.append(f"{'':<11}+ sizes {sizes}  (calibrator_aspect=nearest: sha256 {digest})")
     for name, path in (
         ("prior", ARTIFACTS / "prior" / "fastdepth_224.onnx"),
         ("matcher", ARTIFACTS / "xfeat" / "xfeat_backbone.onnx"),

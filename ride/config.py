@@ -117,10 +117,11 @@ class PipelineSettings(_Section):
     )
     calibrator_dir: Path = Field(ARTIFACTS / "calibrator", description="folder of calibrator.onnx and its manifest")
     calibrator_aspect: Literal["nearest", "fixed"] = Field(
-        "nearest",
-        description="which working size a session's calibrator runs at: nearest (the exported size whose "
-        "aspect ratio is nearest the frame's; calibrator_dir/sizes/) | fixed (always the primary "
-        "graph's, the frame resized to it)",
+        "fixed",
+        description="which working size a session's calibrator runs at: fixed (the primary graph's, the "
+        "frame resized to it; chosen on the validation worlds, docs/RESULTS.md 'Choosing the shipped "
+        "calibrator') | nearest (the exported size whose aspect ratio is nearest the frame's, "
+        "calibrator_dir/sizes/)",
     )
     providers: tuple[str, ...] = Field(
         ("CPUExecutionProvider",),

@@ -374,8 +374,11 @@ def test_help_lists_every_command_and_version_prints(capsys):
     from ride.paths import ARTIFACTS
     from ride.runtime.state import STATE_VERSION
 
-    calib = identity_sha256([file_sha256(p) for p in graph_files(ARTIFACTS / "calibrator")])
-    assert re.search(rf"^calibrator +calibrator\.onnx( \+ \d sizes)? +sha256 {calib[:12]}$", out, re.M), out
+    graphs = graph_files(ARTIFACTS / "calibrator")
+    assert re.search(rf"^calibrator +calibrator\.onnx +sha256 {file_sha256(graphs[0])[:12]}$", out, re.M), out
+    if len(graphs) > 1:
+        every = identity_sha256([file_sha256(p) for p in graphs])[:12]
+        assert re.search(rf"^ +\+ sizes [0-9x, ]+ +\(calibrator_aspect=nearest: sha256 {every}\)$", out, re.M), out
     assert re.search(rf"^matcher +\S+ +sha256 {file_sha256(ARTIFACTS / 'xfeat/xfeat_backbone.onnx')[:12]}$", out, re.M)
     from ride_client._gen import ride_pb2
 

@@ -467,7 +467,8 @@ class CalibratorSet:
     densified prompts' kernel width) is frozen at its traced size, so each size is its own graph.
     A session runs at the size whose aspect ratio is nearest its frame's (``policy="nearest"``,
     |log(W/H) − log(w/h)|, ties to the primary), or always at the primary size (``"fixed"``:
-    every frame resized to it, the aspect squeezed). Every graph must come from the same model
+    every frame resized to it, the aspect squeezed; only the primary graph is loaded). Every graph
+    must come from the same model
     (the manifests' config hash and weights sha256) with the same anchor slots; ConfigError
     names the one that does not.
     """
@@ -476,7 +477,7 @@ class CalibratorSet:
         self,
         model_dir: str | Path,
         *,
-        policy: str = "nearest",
+        policy: str = "fixed",
         providers: tuple[str, ...] = ("CPUExecutionProvider",),
         intra_op_threads: int = 2,
     ):
@@ -486,7 +487,8 @@ class CalibratorSet:
         self.policy = policy
         self.primary = CalibratorRuntime(self.model_dir, providers=providers, intra_op_threads=intra_op_threads)
         graphs = {self.primary.working_size: self.primary}
-        extra = sorted(p for p in (self.model_dir / SIZES_DIR).glob("*") if p.is_dir())
+        # "fixed" runs the primary graph alone: the others are neither loaded nor part of the identity
+        extra = sorted(p for p in (self.model_dir / SIZES_DIR).glob("*") if p.is_dir()) if policy == "nearest" else []
 
         def model_of(g: CalibratorRuntime) -> tuple:
             ck = g.manifest["checkpoint"]

@@ -132,7 +132,7 @@ class Runtime:
         providers: tuple[str, ...] = ("CPUExecutionProvider",),
         threads: int = 2,
         prior_qdq: str = "float",
-        calibrator_aspect: str = "nearest",
+        calibrator_aspect: str = "fixed",
     ):
         # Without maps the runtime cannot relocalize: every frame must bring its anchors (evaluation
         # with depth-sensor anchors, or a robot whose own localizer supplies them).
@@ -149,8 +149,8 @@ class Runtime:
             config.matcher if config.matcher.onnx_threads is not None else replace(config.matcher, onnx_threads=threads)
         )
         self.matcher = make_matcher(matcher, mcfg)
-        # the calibrator at every working size it was exported at; a session runs the one nearest
-        # its frame's aspect ratio (``calibrator_aspect``: nearest | fixed = always the primary)
+        # the calibrator at the working sizes it was exported at: ``calibrator_aspect`` fixed runs
+        # every session at the primary size, nearest at the size nearest its frame's aspect ratio
         self.calibrators = CalibratorSet(
             calibrator_dir, policy=calibrator_aspect, providers=providers, intra_op_threads=threads
         )

@@ -4,6 +4,7 @@ each size, which size a session of a given frame size runs, and the sets that ar
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -24,7 +25,7 @@ from export.calibrator import (
 )
 from models import RideCalibrator
 from ride.calibrate.calibrator import MANIFEST_NAME, ONNX_NAME, SIZES_DIR, CalibratorSet
-from ride.errors import ConfigError, InvalidInputError
+from ride.errors import ConfigError, IdentityMismatchError, InvalidInputError
 from ride.runtime.pipeline import Runtime
 
 # small sizes keep the exports quick: 4:3 primary, 3:2 and 2:1
@@ -68,7 +69,7 @@ def test_layout_and_manifests(exported, model):
 def test_each_size_is_the_torch_step_at_that_size(exported, model, size):
     """Tolerances: export.calibrator.TOLERANCES (as every export's parity check)."""
     W, H = size
-    s = CalibratorSet(exported[0], intra_op_threads=1)
+    s = CalibratorSet(exported[0], policy="nearest", intra_op_threads=1)
     g = s.graphs[size]
     x = random_frame(11, H, W, M, flow=True)
     st = random_state(11, model, H, W, initialised=True)
@@ -78,7 +79,7 @@ def test_each_size_is_the_torch_step_at_that_size(exported, model, size):
 
 
 def test_a_session_runs_the_size_nearest_its_aspect(exported):
-    s = CalibratorSet(exported[0], intra_op_threads=1)
+    s = CalibratorSet(exported[0], policy="nearest", intra_op_threads=1)
     assert s.sizes == list(SIZES)
     pick = {wh: s.for_frame(*wh).working_size for wh in [(640, 480), (600, 400), (1280, 640), (1920, 1080), (480, 640)]}
     # 1.78 is nearer 2.0 than 1.5 in log ratio; portrait frames get the primary (all graphs are landscape)
@@ -90,7 +91,8 @@ def test_a_session_runs_the_size_nearest_its_aspect(exported):
         (480, 640): (64, 48),
     }
     fixed = CalibratorSet(exported[0], policy="fixed", intra_op_threads=1)
-    assert {fixed.for_frame(*wh).working_size for wh in pick} == {(64, 48)}
+    assert {fixed.for_frame(*wh).working_size for wh in pick} == {(64, 48)} and fixed.sizes == [(64, 48)]
+    assert CalibratorSet(exported[0], intra_op_threads=1).policy == "fixed"  # the default
     with pytest.raises(ConfigError, match="aspect policy"):
         CalibratorSet(exported[0], policy="widest")
 
@@ -102,11 +104,11 @@ def test_sets_that_are_not_one_model_are_refused(exported, model, tmp_path):
     other = RideCalibrator().eval()
     export_calibrator(other, out / SIZES_DIR / "96x64", height=64, width=96, max_anchors=M)
     with pytest.raises(ConfigError, match="another model"):
-        CalibratorSet(out, intra_op_threads=1)
+        CalibratorSet(out, policy="nearest", intra_op_threads=1)
     shutil.rmtree(out / SIZES_DIR / "96x64")
     (out / SIZES_DIR / "128x64").rename(out / SIZES_DIR / "128x32")
     with pytest.raises(ConfigError, match="must be named so"):
-        CalibratorSet(out, intra_op_threads=1)
+        CalibratorSet(out, policy="nearest", intra_op_threads=1)
 
 
 def test_reexport_keeps_exactly_the_sizes_asked(exported, model, tmp_path):
@@ -114,7 +116,7 @@ def test_reexport_keeps_exactly_the_sizes_asked(exported, model, tmp_path):
     shutil.copytree(exported[0], out)
     export_calibrator_set(model, out, sizes=SIZES[:1], max_anchors=M)
     assert not (out / SIZES_DIR).exists()
-    assert CalibratorSet(out, intra_op_threads=1).sizes == [SIZES[0]]
+    assert CalibratorSet(out, policy="nearest", intra_op_threads=1).sizes == [SIZES[0]]
 
 
 def test_sizes_argument():
@@ -126,16 +128,23 @@ def test_sizes_argument():
 
 
 def test_runtime_sessions_carry_their_graphs_state(exported):
-    rt = Runtime({}, calibrator_dir=exported[0], threads=1)
+    rt = Runtime({}, calibrator_dir=exported[0], threads=1, calibrator_aspect="nearest")
     K = np.array([[100.0, 0, 63.5], [0, 100.0, 31.5], [0, 0, 1]])
     wide = rt.new_session(None, K, 128, 64)
     assert rt.working_size_for(128, 64) == (128, 64) and wide.calibrator.hidden.shape == (1, 16, 8, 16)
     assert rt.check_state(wide) is wide
-    # the same route's state on a runtime that squeezes every frame to the primary size is refused
+    # the same route's state on a runtime that squeezes every frame to the primary size is refused:
+    # its calibrator is the primary graph alone (the identity), and its state arrays have other shapes
     fixed = Runtime({}, calibrator_dir=exported[0], threads=1, calibrator_aspect="fixed")
-    with pytest.raises(InvalidInputError, match="calibrator arrays"):
+    with pytest.raises(IdentityMismatchError, match="calibrator"):
         fixed.check_state(wide)
+    fixed_state = fixed.new_session(None, K, 128, 64)
+    assert fixed_state.calibrator.hidden.shape == (1, 16, 6, 8)
+    with pytest.raises(InvalidInputError, match="calibrator arrays"):
+        fixed.check_state(replace(fixed_state, calibrator=wide.calibrator))
     # the identity of a set covers every graph: the primary graph alone is another calibrator
     alone = exported[0].parent / "alone"
     shutil.copytree(exported[0], alone, ignore=shutil.ignore_patterns(SIZES_DIR))
-    assert Runtime({}, calibrator_dir=alone, threads=1).identity.calibrator.sha256 != rt.identity.calibrator.sha256
+    alone_rt = Runtime({}, calibrator_dir=alone, threads=1, calibrator_aspect="nearest")
+    assert alone_rt.identity.calibrator.sha256 != rt.identity.calibrator.sha256
+    assert alone_rt.identity.calibrator.sha256 == fixed.identity.calibrator.sha256  # fixed: the primary alone

@@ -23,7 +23,7 @@ def _folder(size: tuple[int, int]) -> Path:
 
 
 def test_the_shipped_calibrator_has_every_default_working_size():
-    assert CalibratorSet(PACKAGED_CALIBRATOR, intra_op_threads=1).sizes == list(DEFAULT_SIZES)
+    assert CalibratorSet(PACKAGED_CALIBRATOR, policy="nearest", intra_op_threads=1).sizes == list(DEFAULT_SIZES)
 
 
 @pytest.mark.parametrize("size", DEFAULT_SIZES, ids=lambda s: f"{s[0]}x{s[1]}")

@@ -159,6 +159,13 @@ def test_resume_keeps_finished_steps(runs, tmp_path):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
+def test_resume_refuses_the_steps_of_another_recipe(runs):
+    r, root, _, _ = runs
+    other = parse_recipe(TINY.replace("w9 = 0.5", "w9 = 0.7"), source="other.toml")
+    with pytest.raises(ConfigError, match="recipe step 3: .* another configuration"):
+        run_recipe(other, root / "a", resume=True)
+
+
 def test_another_world_in_the_data_root_is_refused(runs):
     r, root, _, _ = runs
     cfg = r.train_config(root / "a" / "data", r.steps[0])

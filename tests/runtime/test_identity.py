@@ -96,10 +96,9 @@ def _short(sha: str) -> str:
 class TestServedIdentity:
     def test_names_every_artifact_by_its_file_hash(self, runtime, gmap):
         ident = runtime.identity
-        # every working size's graph (ride.calibrate.calibrator.identity_sha256)
-        graphs = [file_sha256(p) for p in graph_files(PACKAGED_CALIBRATOR)]
-        assert len(graphs) == len(runtime.calibrators.sizes) >= 1
-        assert ident.calibrator.sha256 == identity_sha256(graphs)
+        # the default (calibrator_aspect = fixed) runs and names the primary graph alone
+        assert runtime.calibrators.sizes == [runtime.calibrator.working_size]
+        assert ident.calibrator.sha256 == file_sha256(PACKAGED_CALIBRATOR / ONNX_NAME)
         assert ident.calibrator.manifest_version == runtime.calibrator.manifest["format_version"] == 1
         assert (ident.prior.spec, ident.prior.kind, ident.prior.sha256) == ("map", "map", None)
         assert ident.matcher.name == "xfeat_mnn" and ident.matcher.library is None
@@ -109,6 +108,12 @@ class TestServedIdentity:
         js = json.loads(json.dumps(ident.to_dict()))  # the JSON form is plain JSON
         assert js["maps"] == [{"map_id": "room", "sha256": m.sha256, "n_gaussians": len(gmap)}]
         assert js["calibrator"] == {"sha256": ident.calibrator.sha256, "manifest_version": 1}
+
+    def test_every_working_size_is_in_the_identity_where_sessions_may_run_it(self, gmap):
+        rt = Runtime({"room": gmap}, prior="map", calibrator_aspect="nearest")
+        graphs = [file_sha256(p) for p in graph_files(PACKAGED_CALIBRATOR)]
+        assert len(graphs) == len(rt.calibrators.sizes)
+        assert rt.identity.calibrator.sha256 == identity_sha256(graphs)
 
     def test_learned_prior_and_opencv_matcher(self, gmap):
         rt = Runtime({"room": gmap}, prior="fastdepth#flip", matcher="sift", threads=1)
