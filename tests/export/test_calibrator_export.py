@@ -32,9 +32,10 @@ from export.calibrator import (
     reference_step,
     run_session,
     tolerances_for,
+    weights_sha256,
 )
 from models import CalibratorInputs, FlowInputs, RideCalibrator
-from models.train import TrainConfig, make_checkpoint, save_checkpoint
+from models.train import TrainConfig, load_checkpoint, make_checkpoint, save_checkpoint
 from ride.calibrate.calibrator import (
     INPUT_NAMES,
     MANIFEST_NAME,
@@ -155,6 +156,7 @@ class TestGraph:
             "config_hash": ck_dict["config_hash"],
             "stage": 3,
             "metrics": METRICS,
+            "weights_sha256": weights_sha256(load_checkpoint(ck)),
         }
         shapes = {e["name"]: (e["shape"], e["dtype"]) for e in m["inputs"] + m["outputs"]}
         assert [e["name"] for e in m["inputs"]] == list(INPUT_NAMES)
@@ -169,7 +171,13 @@ class TestGraph:
 
     def test_bare_model_manifest_and_arguments(self, model, tmp_path):
         m = export_calibrator(model, tmp_path, height=64, width=96, max_anchors=32)
-        assert m["checkpoint"] == {"path": None, "config_hash": None, "stage": None, "metrics": None}
+        assert m["checkpoint"] == {
+            "path": None,
+            "config_hash": None,
+            "stage": None,
+            "metrics": None,
+            "weights_sha256": weights_sha256(model),
+        }
         assert m["working_size"] == {"height": 64, "width": 96} and m["max_anchors"] == 32
         rt = CalibratorRuntime(tmp_path, intra_op_threads=1)
         assert rt.init_state().hidden.shape == (1, 16, 8, 12)
