@@ -207,3 +207,11 @@ def test_the_shipped_checkpoint_is_the_committed_recipes():
     assert json.loads(json.dumps(stored)) == want
     assert {k: ck["config"][k] for k in recipe.derive} == recipe.derive
     assert np.isfinite(rec["seconds_total"])
+
+
+@pytest.mark.parametrize("path", sorted((REPO_ROOT / "models" / "recipes").glob("*.toml")), ids=lambda p: p.name)
+def test_every_committed_recipe_is_valid(path):
+    r = load_recipe(path)
+    assert r.steps[0].stage == 1 and r.steps[-1].stage == 3
+    for step in r.steps:
+        r.train_config("data", step)  # every step's TrainConfig builds
