@@ -26,11 +26,9 @@ import shutil
 import subprocess
 import time
 import tomllib
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-from models.calibrator import CalibratorConfig
-from models.data import PriorMixConfig, WorldSpread
 from models.losses import LossWeights
 from models.train import (
     INIT_OVERRIDABLE,
@@ -40,6 +38,7 @@ from models.train import (
     read_checkpoint,
     save_checkpoint,
     train,
+    train_config_from_dict,
 )
 from ride.errors import ConfigError
 
@@ -74,37 +73,18 @@ class Recipe:
         return hashlib.sha256(self.text.encode()).hexdigest()
 
     def train_config(self, data_root: str | Path, step: RecipeStep) -> TrainConfig:
-        """The TrainConfig of one step: the shared fields, this step's epochs at its stage
-        (0 elsewhere) and its w9."""
-        kw = dict(self.train)
-        weights = dict(kw.pop("weights", {}))
-        if step.w9 is not None:
-            weights["w9"] = step.w9
+        """The TrainConfig of one step: the defaults with the shared fields over them (nested
+        tables merged key by key), this step's epochs at its stage (0 elsewhere) and its w9;
+        built and checked as a checkpoint's config is (``models.train.train_config_from_dict``)."""
+        d = _jsonable(asdict(TrainConfig()))
+        for k, v in self.train.items():
+            d[k] = {**d[k], **v} if isinstance(v, dict) and isinstance(d.get(k), dict) else v
         epochs = [0, 0, 0]
         epochs[step.stage - 1] = step.epochs
-        if "priors" in kw:
-            p = dict(kw["priors"])
-            kw["priors"] = PriorMixConfig(
-                weights=tuple(p.get("weights", (1.0, 0.0, 0.0))), onnx_path=p.get("onnx_path")
-            )
-        if "spread" in kw:
-            sp = dict(kw["spread"])
-            if sp.get("sizes") is not None:
-                sp["sizes"] = tuple(tuple(wh) for wh in sp["sizes"])
-            for k in ("fps", "focal_px_at_640"):
-                if k in sp:
-                    sp[k] = tuple(sp[k])
-            kw["spread"] = WorldSpread(**sp)
-        if "model" in kw:
-            kw["model"] = CalibratorConfig(
-                **{k: tuple(v) if isinstance(v, list) else v for k, v in kw["model"].items()}
-            )
-        for k in ("split_fractions",):
-            if k in kw:
-                kw[k] = tuple(kw[k])
-        return TrainConfig(
-            **kw, data_root=str(data_root), epochs=tuple(epochs), weights=replace(LossWeights(), **weights)
-        )
+        d.update(data_root=str(data_root), epochs=epochs)
+        if step.w9 is not None:
+            d["weights"] = {**d["weights"], "w9": step.w9}
+        return train_config_from_dict(d)
 
 
 def parse_recipe(text: str, *, source: str = "recipe") -> Recipe:
