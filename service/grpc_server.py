@@ -317,8 +317,10 @@ class _GrpcCall:
         set_code = self.servicer_context.code()
         if set_code is not None:
             code = set_code.name
+        elif self.raised:
+            code = "UNKNOWN"
         else:
-            code = "UNKNOWN" if self.raised else "OK" if self.finished else "CANCELLED"
+            code = "OK" if self.finished and not _client_cancelled(self.servicer_context) else "CANCELLED"
         ms = (time.perf_counter() - self.t0) * 1e3
         if self.span.is_recording():
             self.span.set_attribute("rpc.grpc.status_code", getattr(grpc.StatusCode, code).value[0])
@@ -351,6 +353,15 @@ class _GrpcCall:
             finally:
                 context_api.detach(token)
             yield item
+
+
+def _client_cancelled(context: grpc.ServicerContext) -> bool:
+    """Whether the client cancelled the call. grpc's sync server has no public accessor for it; a
+    stream the client cancels can also end its handler as if the client had half-closed (the failed
+    read reports end of stream first), so only the call's own state tells. Without that state
+    (another grpc), a handler that returned counts as answered."""
+    state = getattr(context, "_state", None)
+    return getattr(state, "client", None) == "cancelled"
 
 
 def _traced(behavior: Callable, method: str, metadata, *, streaming: bool) -> Callable:
