@@ -1,8 +1,8 @@
 """The stress protocol (docs/RESULTS.md, "Stress protocol"): RIDE and the per-frame baselines on
 variants of ICL that change what the walk changes — speed (every 1/2/4/8/16 frames), aspect
-(4:3, 3:2, 16:9 centre crops) and a worse prior (FastDepth at a lower input size, at every speed,
-4:3) — through the
-served path, one table.
+(4:3, 3:2, 16:9 centre crops), another camera (the walk's 540 × 360 frame, then also a hand-held
+camera's motion blur, exposure drift, noise and JPEG) and a worse prior (FastDepth at a lower
+input size), each at every speed — through the served path, one table.
 
     .venv/bin/python benchmarks/stress.py                       # the whole grid, resumable
     .venv/bin/python benchmarks/stress.py --only 'icl_e1_*,icl_e2_4x3'   # a subset (names, globs)
@@ -35,7 +35,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ride.data.variants import write_variant  # noqa: E402
+from ride.data.sequence import Sequence  # noqa: E402
+from ride.data.variants import fit_window, write_variant  # noqa: E402
 from ride.eval.depth import BASELINE_METHODS  # noqa: E402
 
 SEQ = "../shared/data/icl_livingroom1"
@@ -43,15 +44,24 @@ MAP = "runs/icl_every10.ply"
 CACHE = "runs/stress"
 EVERY = (1, 2, 4, 8, 16)
 ASPECTS = ("4:3", "3:2", "16:9")
+CAMERA_WIDTH = 540  # the held-out head-mounted walk's frame: 540 × 360
+PHOTOMETRY = "handheld"  # ride.data.variants.PHOTOMETRY_PRESETS
 WORSE_PRIOR_SIZE = 160  # FastDepth's network input, square (the packaged graph runs at 224 × 224)
 METRICS = (("abs_rel", "AbsRel", -1), ("delta1", "δ1", +1), ("tge", "TGE", -1))  # sign: +1 higher is better
 
 
-def variant_name(every: int, aspect: str, prior: str | None = None, tag: str = "icl") -> str:
-    return f"{tag}_e{every}_{aspect.replace(':', 'x')}" + (f"_{prior}" if prior else "")
+def variant_name(every: int, aspect: str, prior: str | None = None, tag: str = "icl", camera: str = "") -> str:
+    return f"{tag}_e{every}_{aspect.replace(':', 'x')}{camera}" + (f"_{prior}" if prior else "")
 
 
-def grid(every=EVERY, aspects=ASPECTS, worse_prior_size: int | None = WORSE_PRIOR_SIZE, tag: str = "icl") -> list[dict]:
+def grid(
+    every=EVERY,
+    aspects=ASPECTS,
+    worse_prior_size: int | None = WORSE_PRIOR_SIZE,
+    tag: str = "icl",
+    camera_width: int | None = CAMERA_WIDTH,
+    photometry: str | None = PHOTOMETRY,
+) -> list[dict]:
     """The variants, in the order they run: the cheap ones (few frames) first."""
     rows = [
         {
@@ -64,6 +74,21 @@ def grid(every=EVERY, aspects=ASPECTS, worse_prior_size: int | None = WORSE_PRIO
         for k in sorted(every, reverse=True)
         for a in aspects
     ]
+    if camera_width:  # another camera: the held-out walk's 3:2 frame at its width, then also its photometry
+        for cam in ("", photometry) if photometry else ("",):
+            suffix = f"_w{camera_width}" + (f"_{cam}" if cam else "")
+            rows += [
+                {
+                    "name": variant_name(k, "3:2", None, tag, suffix),
+                    "every": k,
+                    "aspect": "3:2",
+                    "prior": None,
+                    "folder": variant_name(k, "3:2", None, tag, suffix),
+                    "width": camera_width,
+                    "photometry": cam or None,
+                }
+                for k in sorted(every, reverse=True)
+            ]
     if worse_prior_size:  # the worse prior at every speed, 4:3
         prior_tag = f"fd{worse_prior_size}"
         rows += [
@@ -156,7 +181,12 @@ def run_grid(
         print(f"[stress] {r['name']}: {shlex.join(cmd)}", flush=True)
         if dry_run:
             continue
-        write_variant(seq, folder, every=r["every"], aspect=None if r["aspect"] == "4:3" else r["aspect"])
+        aspect = None if r["aspect"] == "4:3" else r["aspect"]
+        scale = 1.0
+        if r.get("width"):
+            cam = Sequence(seq).camera
+            scale = r["width"] / fit_window(cam.width, cam.height, aspect).width
+        write_variant(seq, folder, every=r["every"], aspect=aspect, scale=scale, photometry=r.get("photometry"))
         t0 = time.monotonic()
         tmp = out.with_suffix(".json.part")
         with open(cache / "logs" / f"{r['name']}{'_' + label if label else ''}.log", "w") as log:
@@ -258,6 +288,12 @@ def main() -> int:
     )
     ap.add_argument("--tag", default="icl", help="variant name prefix (e.g. seed101 for --seq runs/val/seed_101)")
     ap.add_argument("--worse-prior-size", type=int, default=WORSE_PRIOR_SIZE, help="0 = no worse-prior variant")
+    ap.add_argument(
+        "--camera-width", type=int, default=CAMERA_WIDTH, help="another camera: 3:2 crop scaled to this width; 0 = none"
+    )
+    ap.add_argument(
+        "--photometry", default=PHOTOMETRY, help="its image formation (ride.data.variants preset); '' = none"
+    )
     ap.add_argument("--only", help="comma list of variant names or globs (icl_e1_*): run only those")
     ap.add_argument("--json", help="the summary (default docs/results/stress_TAG.json; '' = none)")
     ap.add_argument(
@@ -274,7 +310,14 @@ def main() -> int:
     ap.add_argument("--markdown", action="store_true", help="print the table as markdown")
     a = ap.parse_args()
     cache = Path(a.cache)
-    rows = grid([int(k) for k in a.every.split(",")], a.aspects.split(","), a.worse_prior_size or None, a.tag)
+    rows = grid(
+        [int(k) for k in a.every.split(",")],
+        a.aspects.split(","),
+        a.worse_prior_size or None,
+        a.tag,
+        a.camera_width or None,
+        a.photometry or None,
+    )
     a.json = f"docs/results/stress_{a.tag}.json" if a.json is None else a.json
     todo = rows if not a.only else [r for r in rows if any(fnmatch(r["name"], p) for p in a.only.split(","))]
     if not todo:

@@ -1,6 +1,6 @@
-"""Stress variants of a TUM-layout sequence: fewer frames, another aspect, another resolution.
+"""Stress variants of a TUM-layout sequence: fewer frames, another aspect, another camera.
 
-``write_variant(src, out, every=K, aspect="16:9", scale=s)`` reads ``src`` with
+``write_variant(src, out, every=K, aspect="16:9", photometry="handheld", scale=s)`` reads ``src`` with
 ``ride.data.sequence.Sequence`` and writes a new sequence with ``SequenceWriter`` (no TUM parsing
 of its own): RGB, depth, ``camera.json`` and the ground-truth poses of the kept frames, consistent
 with one another. The world frame is unchanged, so the source's map serves the variant.
@@ -20,7 +20,23 @@ Operations, in this order:
      target adds columns (W' = round(H · a)), a narrower one rows; the border is black RGB and
      depth 0 (invalid); cx' = cx + x0, cy' = cy + y0 with x0, y0 the left / top border.
 
-3. ``scale=s`` (0 < s ≤ 1): W' = round(W s), H' = round(H s); K by
+3. ``photometry=Photometry(...)`` (or a preset name, ``PHOTOMETRY_PRESETS``): what another,
+   worse camera does to the same light, applied to each kept frame at the source's resolution
+   before the window and the scale:
+
+   - **motion blur** over the exposure time ``exposure_s``: each pixel is averaged along its own
+     motion, from its ground-truth depth and the poses of the source frame and the next one
+     (the previous one for the last frame), scaled by exposure / frame interval; pixels without
+     depth take the median motion of those with it;
+   - **auto-exposure drift**: a gain that walks in log2 steps of ``gain_step_stops`` per source
+     frame, clipped to ± ``gain_max_stops``, applied in linear light (sRGB gamma 2.2) with
+     clipping, so bright regions saturate;
+   - **sensor noise**: Gaussian with variance ``read_noise² + shot_noise · I`` (8-bit units);
+   - **JPEG** at ``jpeg_quality`` (none when 0).
+
+   The draws are seeded per source frame (``seed``), so a subsampled variant sees the same
+   frames as the full one. Depth and poses are untouched.
+4. ``scale=s`` (0 < s ≤ 1): W' = round(W s), H' = round(H s); K by
    ``ride.geometry.scale_intrinsics`` with the exact ratios sx = W'/W, sy = H'/H
    (u' = sx (u + 0.5) − 0.5). RGB is resized with area averaging; depth is sampled at the
    **nearest** source pixel to each target pixel centre (no averaging across depth edges), so a
@@ -37,7 +53,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -45,11 +61,128 @@ import numpy as np
 
 from ride.data.sequence import Camera, Sequence, SequenceWriter
 from ride.errors import InvalidInputError
-from ride.geometry import scale_intrinsics
+from ride.geometry import invert_pose, scale_intrinsics, unproject_depth
 
 VARIANT_FILE = "variant.json"
 VARIANT_VERSION = 1
 FITS = ("crop", "pad")
+
+
+@dataclass(frozen=True, slots=True)
+class Photometry:
+    """A worse camera's image formation (module docstring, operation 3). Zeros switch a part off."""
+
+    exposure_s: float = 0.0  # shutter open time: motion blur along each pixel's motion
+    gain_step_stops: float = 0.0  # auto-exposure drift per source frame (std of the log2 step)
+    gain_max_stops: float = 1.0
+    read_noise: float = 0.0  # std, 8-bit units
+    shot_noise: float = 0.0  # variance per unit of 8-bit intensity
+    jpeg_quality: int = 0  # 0 = no compression
+    seed: int = 0
+
+    def __post_init__(self):
+        for k in ("exposure_s", "gain_step_stops", "gain_max_stops", "read_noise", "shot_noise"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise InvalidInputError(f"photometry.{k} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.jpeg_quality, int) and 0 <= self.jpeg_quality <= 100):
+            raise InvalidInputError(f"photometry.jpeg_quality must be an int in [0, 100], got {self.jpeg_quality!r}")
+
+
+# A hand-held or head-worn consumer camera indoors: 12 ms exposure, auto-exposure that drifts by
+# about a sixth of a stop per frame, visible noise and moderate JPEG.
+PHOTOMETRY_PRESETS = {
+    "handheld": Photometry(
+        exposure_s=0.012, gain_step_stops=0.15, gain_max_stops=1.0, read_noise=3.0, shot_noise=0.6, jpeg_quality=75
+    ),
+}
+
+
+def parse_photometry(photometry: Photometry | str | dict | None) -> Photometry | None:
+    """A ``Photometry``, a preset name, its fields as a dict, or None (the source's images)."""
+    if photometry is None or isinstance(photometry, Photometry):
+        return photometry
+    if isinstance(photometry, str):
+        if photometry not in PHOTOMETRY_PRESETS:
+            raise InvalidInputError(
+                f"photometry preset must be one of {sorted(PHOTOMETRY_PRESETS)}, got {photometry!r}"
+            )
+        return PHOTOMETRY_PRESETS[photometry]
+    if isinstance(photometry, dict):
+        unknown = set(photometry) - set(Photometry.__slots__)
+        if unknown:
+            raise InvalidInputError(
+                f"photometry: unknown fields {sorted(unknown)} (known: {list(Photometry.__slots__)})"
+            )
+        return Photometry(**photometry)
+    raise InvalidInputError(
+        f"photometry must be a preset name, a dict or a Photometry, got {type(photometry).__name__}"
+    )
+
+
+def motion_flow(depth_m: np.ndarray, K: np.ndarray, T_wc_a: np.ndarray, T_wc_b: np.ndarray) -> np.ndarray:
+    """[H, W, 2] px: where each pixel of frame a (its depth, 0 = unknown) lands in frame b, minus
+    where it is. Pixels without depth, or that land behind b, take the median of the others (zero
+    when none has depth)."""
+    p_a = unproject_depth(K, depth_m.astype(np.float64))
+    T_ba = invert_pose(T_wc_b) @ T_wc_a
+    p_b = p_a @ T_ba[:3, :3].T + T_ba[:3, 3]
+    H, W = depth_m.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        flow = np.stack(
+            [K[0, 0] * p_b[..., 0] / p_b[..., 2] + K[0, 2] - u, K[1, 1] * p_b[..., 1] / p_b[..., 2] + K[1, 2] - v], -1
+        )
+    ok = (depth_m > 0) & (p_b[..., 2] > 1e-6) & np.isfinite(flow).all(-1)
+    fill = np.median(flow[ok], axis=0) if ok.any() else np.zeros(2)
+    flow[~ok] = fill
+    return flow.astype(np.float32)
+
+
+def motion_blur(rgb: np.ndarray, flow: np.ndarray, fraction: float, max_samples: int = 24) -> np.ndarray:
+    """Average of ``rgb`` along ``fraction`` × each pixel's motion, centred on the pixel (a box
+    shutter); samples every pixel of the longest streak, at most ``max_samples``."""
+    length = float(np.abs(flow).max()) * fraction if flow.size else 0.0
+    n = int(min(max_samples, np.ceil(length)))
+    if n < 2:
+        return rgb
+    H, W = rgb.shape[:2]
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    acc = np.zeros(rgb.shape, np.float32)
+    for s in np.linspace(-0.5, 0.5, n, dtype=np.float32) * np.float32(fraction):
+        acc += cv2.remap(
+            rgb, u + s * flow[..., 0], v + s * flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+        )
+    return np.clip(np.rint(acc / n), 0, 255).astype(np.uint8)
+
+
+def exposure_gains(n: int, photometry: Photometry) -> np.ndarray:
+    """log2 gain of each of n source frames: a clipped random walk from 0."""
+    steps = np.random.default_rng([photometry.seed, 0]).normal(0.0, photometry.gain_step_stops, n)
+    g, out = 0.0, np.zeros(n)
+    for i in range(1, n):
+        g = float(np.clip(g + steps[i], -photometry.gain_max_stops, photometry.gain_max_stops))
+        out[i] = g
+    return out
+
+
+def apply_photometry(rgb: np.ndarray, gain_stops: float, photometry: Photometry, frame: int) -> np.ndarray:
+    """Gain in linear light, then noise, then JPEG (the blur comes first, from ``motion_blur``)."""
+    x = rgb.astype(np.float32)
+    if gain_stops:
+        x = 255.0 * np.clip((x / 255.0) ** 2.2 * 2.0**gain_stops, 0.0, 1.0) ** (1 / 2.2)
+    if photometry.read_noise or photometry.shot_noise:
+        var = photometry.read_noise**2 + photometry.shot_noise * x
+        x = x + np.random.default_rng([photometry.seed, 1, frame]).normal(size=x.shape).astype(np.float32) * np.sqrt(
+            var
+        )
+    out = np.clip(np.rint(x), 0, 255).astype(np.uint8)
+    if photometry.jpeg_quality:
+        ok, buf = cv2.imencode(
+            ".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, photometry.jpeg_quality]
+        )
+        out = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    return out
 
 
 def parse_aspect(aspect: str | float) -> float:
@@ -136,7 +269,13 @@ def _resize(rgb: np.ndarray, depth: np.ndarray | None, W: int, H: int):
     return rgb, depth
 
 
-def variant_spec(every: int = 1, aspect: str | float | None = None, fit: str = "crop", scale: float = 1.0) -> dict:
+def variant_spec(
+    every: int = 1,
+    aspect: str | float | None = None,
+    fit: str = "crop",
+    scale: float = 1.0,
+    photometry: Photometry | str | dict | None = None,
+) -> dict:
     if not isinstance(every, (int, np.integer)) or isinstance(every, bool) or every < 1:
         raise InvalidInputError(f"every must be an int >= 1, got {every!r}")
     if not (0.0 < float(scale) <= 1.0):
@@ -145,7 +284,11 @@ def variant_spec(every: int = 1, aspect: str | float | None = None, fit: str = "
         parse_aspect(aspect)
     if fit not in FITS:
         raise InvalidInputError(f"fit must be one of {FITS}, got {fit!r}")
-    return {"every": int(every), "aspect": aspect, "fit": fit, "scale": float(scale)}
+    spec = {"every": int(every), "aspect": aspect, "fit": fit, "scale": float(scale)}
+    photo = parse_photometry(photometry)
+    if photo is not None:  # absent otherwise, so records of plain variants stay as they were
+        spec["photometry"] = asdict(photo)
+    return spec
 
 
 def write_variant(
@@ -156,12 +299,14 @@ def write_variant(
     aspect: str | float | None = None,  # "4:3" | "3:2" | "16:9" | W / H; None = the source's
     fit: str = "crop",  # "crop" | "pad"
     scale: float = 1.0,
+    photometry: Photometry | str | dict | None = None,  # a worse camera (operation 3); None = the source's
     overwrite: bool = False,
 ) -> Path:
     """Write the variant of ``src`` to ``out`` (module docstring); returns ``out``. An ``out``
     whose ``variant.json`` records the same source and parameters is left as it is."""
     seq = src if isinstance(src, Sequence) else Sequence(src)
-    spec = variant_spec(every, aspect, fit, scale)
+    spec = variant_spec(every, aspect, fit, scale, photometry)
+    photo = parse_photometry(photometry)
     out = Path(out)
     record_path = out / VARIANT_FILE
     source = str(Path(seq.root).resolve())
@@ -179,8 +324,12 @@ def write_variant(
     new_cam = variant_camera(cam, window, spec["scale"])
     kept = list(range(0, len(seq), spec["every"]))
     writer = SequenceWriter(out, new_cam, comment=f"variant of {source}: {json.dumps(spec)}")
+    gains = exposure_gains(len(seq), photo) if photo is not None else None
     for i in kept:
-        rgb = _apply_window(seq.load_rgb(i), window)
+        rgb = seq.load_rgb(i)
+        if photo is not None:
+            rgb = _photometric_frame(seq, i, rgb, gains[i], photo)
+        rgb = _apply_window(rgb, window)
         depth = _apply_window(seq.load_depth(i), window) if seq[i].depth_path is not None else None
         rgb, depth = _resize(rgb, depth, new_cam.width, new_cam.height)
         writer.add(seq[i].timestamp, np.ascontiguousarray(rgb), depth, seq[i].T_wc)
@@ -197,6 +346,16 @@ def write_variant(
     }
     record_path.write_text(json.dumps(record, indent=2) + "\n")
     return out
+
+
+def _photometric_frame(seq: Sequence, i: int, rgb: np.ndarray, gain: float, photo: Photometry) -> np.ndarray:
+    if photo.exposure_s > 0 and len(seq) > 1:
+        j = i + 1 if i + 1 < len(seq) else i - 1
+        dt = abs(seq[j].timestamp - seq[i].timestamp)
+        if dt > 0:
+            flow = motion_flow(seq.load_depth(i), seq.camera.K, seq[i].T_wc, seq[j].T_wc)
+            rgb = motion_blur(rgb, flow, photo.exposure_s / dt)
+    return apply_photometry(rgb, gain, photo, i)
 
 
 def source_pixel(record: dict, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

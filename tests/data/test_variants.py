@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from dataclasses import asdict as _asdict
 
 import numpy as np
 import pytest
@@ -10,7 +11,11 @@ import pytest
 from ride.data.sequence import Camera, Sequence, SequenceWriter
 from ride.data.variants import (
     VARIANT_FILE,
+    Photometry,
+    exposure_gains,
     fit_window,
+    motion_blur,
+    motion_flow,
     nearest_source_index,
     parse_aspect,
     source_pixel,
@@ -164,3 +169,65 @@ def test_ride_eval_on_a_variant(tmp_path):
     for name in ("ride", "robust_scale_spatial"):
         m = res["methods"][name]
         assert m["frames_scored"] == 3 and m["abs_rel"] is not None and m["delta1"] is not None
+
+
+# ---- another camera: motion blur, exposure drift, noise, JPEG ---------------------------------
+
+
+def test_motion_flow_of_a_sideways_step_is_the_stereo_disparity():
+    """A camera moved by b along its own x sees a point at depth z shift by −fx b / z (pixels)."""
+    K = np.array([[60.0, 0, 31.5], [0, 61.0, 23.5], [0, 0, 1]])
+    depth = np.full((H, W), 2.0, np.float32)
+    depth[10:20, 10:20] = 4.0
+    depth[0, 0] = 0.0  # no depth: takes the median motion
+    T_a, T_b = np.eye(4), make_pose(np.eye(3), np.array([0.1, 0.0, 0.0]))
+    flow = motion_flow(depth, K, T_a, T_b)
+    np.testing.assert_allclose(flow[30, 40], [-60.0 * 0.1 / 2.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(flow[15, 15], [-60.0 * 0.1 / 4.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(flow[0, 0], [-3.0, 0.0], atol=1e-5)
+
+
+def test_motion_blur_smears_along_the_motion_only():
+    """A vertical edge blurred by a horizontal motion spreads across columns and keeps every row
+    the same; a zero exposure leaves the image as it is."""
+    img = np.zeros((H, W, 3), np.uint8)
+    img[:, W // 2 :] = 200
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[..., 0] = 20.0
+    assert motion_blur(img, flow, 0.0) is img
+    out = motion_blur(img, flow, 0.5)  # a 10 px streak
+    row = out[H // 2, :, 0].astype(int)
+    assert (out == out[:1]).all()  # rows identical
+    assert 0 < row[W // 2 - 3] < row[W // 2 + 3] < 200  # the edge ramps over the streak
+    assert row[0] == 0 and row[-1] == 200  # far from it, unchanged
+    assert np.all(np.diff(row) >= 0)
+
+
+def test_photometry_is_seeded_per_source_frame(src, tmp_path):
+    """A subsampled variant's frames are the full variant's frames (same blur, gain and noise
+    draws), the gain walk stays within its bound, and another seed gives other noise."""
+    photo = Photometry(
+        exposure_s=0.02, gain_step_stops=0.5, gain_max_stops=0.7, read_noise=4, shot_noise=1, jpeg_quality=80
+    )
+    full = Sequence(write_variant(src, tmp_path / "full", photometry=photo))
+    every3 = Sequence(write_variant(src, tmp_path / "e3", every=3, photometry=photo))
+    for k in range(len(every3)):
+        np.testing.assert_array_equal(every3.load_rgb(k), full.load_rgb(3 * k))
+        np.testing.assert_array_equal(every3.load_depth(k), src.load_depth(3 * k))
+    assert np.abs(full.load_rgb(4).astype(int) - src.load_rgb(4).astype(int)).mean() > 2
+    g = exposure_gains(200, photo)
+    assert g[0] == 0 and np.abs(g).max() <= 0.7 + 1e-12 and np.abs(g).max() > 0.3
+    other = Sequence(write_variant(src, tmp_path / "s1", photometry={**_asdict(photo), "seed": 1}))
+    assert not np.array_equal(other.load_rgb(4), full.load_rgb(4))
+    assert _record(tmp_path / "full")["spec"]["photometry"]["exposure_s"] == 0.02
+    assert "photometry" not in _record(write_variant(src, tmp_path / "plain"))["spec"]
+
+
+def test_photometry_errors_name_the_field(src, tmp_path):
+    with pytest.raises(InvalidInputError, match="photometry preset must be one of"):
+        write_variant(src, tmp_path / "a", photometry="phone")
+    with pytest.raises(InvalidInputError, match="photometry.exposure_s"):
+        write_variant(src, tmp_path / "b", photometry={"exposure_s": -1})
+    with pytest.raises(InvalidInputError, match=r"unknown fields \['iso'\]"):
+        write_variant(src, tmp_path / "c", photometry={"iso": 800})
+    assert not (tmp_path / "a").exists()
