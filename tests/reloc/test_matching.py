@@ -25,7 +25,7 @@ import pytest
 from ride.errors import ConfigError, InvalidInputError
 from ride.geometry import make_K, project, scale_intrinsics, transform_points, unproject
 from ride.reloc.matching import MATCHER_NAMES, Matcher, MatcherConfig, Matches, make_matcher
-from ride.reloc.matching.base import detection_size, in_mask, to_full_res
+from ride.reloc.matching.base import detection_size, in_mask, local_contrast, to_full_res
 from ride.synth.textures import load_photo
 from tests.shared_paths import REPO, shared_path
 
@@ -121,6 +121,8 @@ class TestMatcherConfig:
             dict(onnx_threads=1.5),
             dict(lk_window_px=10),
             dict(lk_max_shift_px=0.0),
+            dict(lk_contrast_px=-1.0),
+            dict(lk_contrast_px=float("nan")),
         ],
     )
     def test_rejects_bad_values(self, kw):
@@ -231,6 +233,26 @@ class TestWarp:
         raw = make_matcher("xfeat_mnn", MatcherConfig(refine_lk=False)).match(photo, *warped)
         fine = make_matcher("xfeat_mnn").match(photo, *warped)
         assert np.median(warp_errors(fine)) < 0.5 * np.median(warp_errors(raw))
+
+    @pytest.mark.parametrize("stops", [-0.8, 0.8])
+    def test_lk_holds_when_the_camera_is_exposed_otherwise(self, photo, warped, stops):
+        """The query exposed ±0.8 stop from the render (in linear light, with clipping): raw LK
+        loses most matches (its brightness constancy fails), LK after local contrast
+        normalisation keeps them at the precision it has on equal exposures."""
+        lin = (photo.astype(np.float64) / 255) ** 2.2 * 2.0**stops
+        exposed = np.round(255 * np.clip(lin, 0, 1) ** (1 / 2.2)).astype(np.uint8)
+        same = make_matcher("xfeat_mnn").match(photo, *warped)
+        raw = make_matcher("xfeat_mnn", MatcherConfig(lk_contrast_px=0.0)).match(exposed, *warped)
+        fine = make_matcher("xfeat_mnn").match(exposed, *warped)
+        assert len(raw) < 0.5 * len(fine), (len(raw), len(fine))
+        assert len(fine) >= 0.7 * len(same), (len(fine), len(same))
+        assert np.median(warp_errors(fine)) < 1.25 * np.median(warp_errors(same)) + 0.05
+
+    def test_local_contrast_ignores_an_affine_intensity_change(self, photo):
+        g = cv2.cvtColor(photo, cv2.COLOR_RGB2GRAY)
+        a = local_contrast(g, 8.0).astype(int)
+        b = local_contrast(np.clip(0.6 * g.astype(float) + 30, 0, 255).astype(np.uint8), 8.0).astype(int)
+        assert np.median(np.abs(a - b)) <= 3  # quantisation of the scaled image
 
 
 class TestRenderMask:

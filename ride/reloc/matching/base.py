@@ -83,6 +83,8 @@ class MatcherConfig:
     refine_lk: bool = True  # refine render points to sub-pixel by Lucas–Kanade on the query patch
     lk_window_px: int = 11  # LK window side (odd), full-resolution px
     lk_max_shift_px: float = 4.0  # a refinement that fails or moves the render point farther drops the match
+    lk_contrast_px: float = 8.0  # LK on both images after local contrast normalisation at this σ (px), so
+    # that the camera's exposure and white balance need not be the map's; 0 = raw intensities
 
     def __post_init__(self) -> None:
         if not 8 <= self.max_keypoints <= 100_000:
@@ -114,6 +116,8 @@ class MatcherConfig:
             raise ConfigError(f"matcher.lk_window_px must be odd and in [5, 51], got {self.lk_window_px}")
         if not 0 < self.lk_max_shift_px <= 32:
             raise ConfigError(f"matcher.lk_max_shift_px must be in (0, 32] px, got {self.lk_max_shift_px}")
+        if not (np.isfinite(self.lk_contrast_px) and 0 <= self.lk_contrast_px <= 64):
+            raise ConfigError(f"matcher.lk_contrast_px must be in [0, 64] px (0 = off), got {self.lk_contrast_px}")
 
 
 # name → (module, class) of the core's matchers; imported on demand so that "sift" never touches
@@ -218,6 +222,21 @@ LK_LEVELS = 1  # one pyramid level above full resolution: initial errors up to ~
 LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)  # iterations, px
 
 
+CONTRAST_FLOOR = 2.0  # grey levels: the local deviation below which a region counts as flat (noise)
+CONTRAST_GAIN = 48.0  # grey levels per local standard deviation in the normalised image
+
+
+def local_contrast(gray: np.ndarray, sigma_px: float) -> np.ndarray:
+    """uint8 [H, W]: (I − Gσ∗I) / (√(Gσ∗(I − Gσ∗I)²) + floor), mapped to 128 ± 48 per deviation.
+    An affine change of intensity (exposure, gain, white balance on one channel) leaves it nearly
+    unchanged wherever the image has texture at the scale σ, which is where LK has windows."""
+    x = np.float32(gray)
+    d = cv2.subtract(x, cv2.GaussianBlur(x, (0, 0), sigma_px))
+    sd = cv2.sqrt(cv2.GaussianBlur(cv2.multiply(d, d), (0, 0), sigma_px))
+    n = cv2.divide(d, cv2.add(sd, CONTRAST_FLOOR))
+    return cv2.addWeighted(n, CONTRAST_GAIN, n, 0.0, 128.0, dtype=cv2.CV_8U)  # rounds and saturates
+
+
 def refine_lk(
     gray_query: np.ndarray,  # [H, W] uint8
     gray_render: np.ndarray,  # [H, W] uint8
@@ -225,14 +244,19 @@ def refine_lk(
     uv_render: np.ndarray,  # [M, 2] px, initial guess
     window_px: int,
     max_shift_px: float,
+    contrast_px: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel render points: pyramidal Lucas–Kanade tracks the query patch around each fixed
     query point into the render, starting at the matched render point. Detectors that place
     keypoints on a grid (XFeat: its 8×8 cells) are repeatable to only ~1.5 px; this brings the
     pairs to SIFT-like precision for ~2 ms per 1000 matches. Returns (uv_render [M, 2], ok [M]);
-    ok is False where LK failed or moved the point more than ``max_shift_px`` (likely outliers)."""
+    ok is False where LK failed or moved the point more than ``max_shift_px`` (likely outliers).
+    With ``contrast_px`` > 0 both images are first normalised by ``local_contrast``: LK assumes the
+    same intensities in both, which a camera's exposure relative to the map's breaks."""
     if len(uv_query) == 0:
         return np.zeros((0, 2)), np.zeros(0, bool)
+    if contrast_px > 0:
+        gray_query, gray_render = local_contrast(gray_query, contrast_px), local_contrast(gray_render, contrast_px)
     init = np.ascontiguousarray(uv_render, np.float32).reshape(-1, 1, 2)
     out, status, _ = cv2.calcOpticalFlowPyrLK(
         gray_query,
@@ -267,7 +291,13 @@ def finish(
     scores = np.asarray(scores, np.float32).reshape(-1)
     if config.refine_lk and len(uv_query):
         uv_render, ok = refine_lk(
-            gray_query, gray_render, uv_query, uv_render, config.lk_window_px, config.lk_max_shift_px
+            gray_query,
+            gray_render,
+            uv_query,
+            uv_render,
+            config.lk_window_px,
+            config.lk_max_shift_px,
+            config.lk_contrast_px,
         )
         uv_query, uv_render, scores = uv_query[ok], uv_render[ok].astype(np.float32), scores[ok]
     H, W = gray_render.shape
