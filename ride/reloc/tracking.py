@@ -39,6 +39,8 @@ class TrackingConfig:
     min_kept: float = 0.4  # fewer than this share of the last relocalization's anchors: relocalize
     lk_window_px: int = 21  # Lucas–Kanade window at the frame's size
     lk_levels: int = 3  # pyramid levels above the frame (motion up to ~2^levels · window / 2 px)
+    normalize: bool = True  # LK on frames standardised to one mean and contrast (``to_gray``), so that
+    # auto-exposure between frames does not break it; False = raw intensities
     fb_max_px: float = 0.5  # forward–backward disagreement above this drops a point
     reproj_thresh_px: float = 2.0  # PnP-RANSAC inlier threshold on tracked pixels
     max_step_m: float = 0.3  # tracked pose vs the previous frame's: above is a failure
@@ -155,9 +157,20 @@ def surface_anchors(
     return Anchors(uv=seen.uv[pick], z=seen.z[pick], score=np.ones(len(pick), np.float32), p_w=seen.p_w[pick])
 
 
-def to_gray(image: np.ndarray) -> np.ndarray:
-    """The frame as the tracker reads it: uint8 luminance at the frame's size."""
-    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+NORMALIZED_MEAN, NORMALIZED_STD = 128.0, 48.0  # grey levels of a standardised frame
+
+
+def to_gray(image: np.ndarray, normalize: bool = False) -> np.ndarray:
+    """The frame as the tracker reads it: uint8 luminance at the frame's size; with ``normalize``,
+    standardised to mean 128 and standard deviation 48 over the frame. An exposure change between
+    two frames is close to one gain and offset over the image, which this removes; a local
+    normalisation would also remove the coarse structure that LK's pyramid tracks large motion on."""
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    if not normalize:
+        return gray
+    mean, std = cv2.meanStdDev(gray)
+    gain = NORMALIZED_STD / max(float(std[0, 0]), 1.0)
+    return cv2.addWeighted(gray, gain, gray, 0.0, NORMALIZED_MEAN - gain * float(mean[0, 0]))  # saturates
 
 
 def track_anchors(

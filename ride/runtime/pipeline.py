@@ -384,7 +384,7 @@ def step(
         if runtime.prior.kind != "map" and anchors is None:
             side_prior = runtime._side.submit(run_prior, T_coarse)
     c0 = time.process_time()
-    gray = to_gray(image) if cfg.tracking.enabled and anchors is None else None
+    gray = to_gray(image, cfg.tracking.normalize) if cfg.tracking.enabled and anchors is None else None
     source = "given"
     if anchors is None:
         reloc, source, track_points = _locate(image, gray, T_coarse, gmap, state, runtime, timings)

@@ -131,6 +131,46 @@ class TestOnRealFrames:
         rel = np.abs(warped.z[ok] - depth[v, u][ok]) / depth[v, u][ok]
         assert ok.sum() > 50 and np.median(rel) < 0.03, np.median(rel)
 
+    def test_tracking_holds_through_an_exposure_change(self, icl):
+        """Frame b exposed 0.8 stop darker than frame a (linear light, clipped): tracked on raw
+        intensities LK keeps few points, on standardised frames it tracks as on equal exposures."""
+        seq, gmap, matcher = icl
+        a, b = 120, 124
+        res = _reloc(seq, gmap, matcher, a)
+        seeds = seed_points(res.anchors, res.T_cw, seq.camera.K)
+        T_coarse = perturb_pose(seq[b].T_cw, 0.05, 2.0, np.random.default_rng([0, b]))
+        lin = (seq.load_rgb(b).astype(np.float64) / 255) ** 2.2 * 2.0**-0.8
+        darker = np.round(255 * np.clip(lin, 0, 1) ** (1 / 2.2)).astype(np.uint8)
+
+        def track(normalize: bool, img_b):
+            return track_anchors(
+                to_gray(seq.load_rgb(a), normalize),
+                to_gray(img_b, normalize),
+                seeds,
+                len(seeds),
+                res.T_cw,
+                T_coarse,
+                seq.camera.K,
+                TrackingConfig(normalize=normalize),
+                max_jump_m=0.5,
+                max_jump_deg=15.0,
+            )
+
+        same, raw, norm = track(True, seq.load_rgb(b)), track(False, darker), track(True, darker)
+        assert same.ok and norm.ok, (same.message, norm.message)
+        assert len(norm.anchors) >= 0.9 * len(same.anchors), (len(norm.anchors), len(same.anchors))
+        assert not raw.ok or len(raw.anchors) < 0.5 * len(norm.anchors), (raw.message, len(raw.anchors))
+        dt, dr = pose_error(norm.T_cw, seq[b].T_cw)
+        dt_s, dr_s = pose_error(same.T_cw, seq[b].T_cw)
+        assert dt < dt_s + 0.005 and dr < dr_s + 0.1, (dt, dr, dt_s, dr_s)
+
+    def test_to_gray_standardises_the_frame(self, icl):
+        seq = icl[0]
+        g = to_gray(seq.load_rgb(0), normalize=True).astype(np.float64)
+        assert abs(g.mean() - 128) < 2 and abs(g.std() - 48) < 2
+        half = (seq.load_rgb(0) // 2).astype(np.uint8)
+        assert np.median(np.abs(to_gray(half, True).astype(int) - g)) <= 1
+
     def test_tracking_into_another_place_fails_with_the_reason(self, icl):
         seq, gmap, matcher = icl
         res = _reloc(seq, gmap, matcher, 20)
