@@ -16,7 +16,7 @@ from ride.runtime.pipeline import QueryFrame, Runtime, SessionState
 from tests.robot.robot_logs import PLUMB_BOB_D, distort_image
 from tests.shared_paths import shared_path
 
-FRAMES = list(range(40, 100, 4))
+FRAMES = list(range(0, 211, 5))  # 43 frames along the whole route: relocalized and tracked ones
 
 
 @pytest.fixture(scope="module")

@@ -80,7 +80,12 @@ def test_route_gives_pose_anchors_and_metric_depth(runtime, seq):
         and ((r.anchors_reliability >= 0) & (r.anchors_reliability <= 1)).all()
     )
     assert [x.flow_used for x in results[:2]] == [False, True]
-    assert {"render", "match", "pnp", "prior", "flow", "calibrator", "total"} <= set(r.timings_ms)
+    relocalized = [x for x in results if x.pose_source == "reloc"]
+    tracked = [x for x in results if x.pose_source == "track"]
+    assert relocalized and tracked  # the first frame relocalizes, the realtime preset tracks after it
+    assert {"render", "match", "pnp", "prior", "flow", "calibrator", "total"} <= set(relocalized[-1].timings_ms)
+    assert {"track", "prior", "flow", "calibrator", "total"} <= set(tracked[-1].timings_ms)
+    assert not {"render", "match", "pnp"} & set(tracked[-1].timings_ms)
     assert state.frame_index == N_FRAMES and state.nbytes < 5_000_000
 
 

@@ -33,7 +33,12 @@ EXPECTED = {"INVALID_ARGUMENT", "NOT_FOUND", "FAILED_PRECONDITION", "RESOURCE_EX
 @pytest.fixture(scope="module")
 def server(runtime):
     srv = serve(
-        runtime, port=0, settings=ServerSettings(max_sessions=6, max_queued_frames=4, warmup=False, max_message_mb=4.0)
+        runtime,
+        port=0,
+        # every session at relocalization phase 0, as the local reference route
+        settings=ServerSettings(
+            max_sessions=6, max_queued_frames=4, warmup=False, max_message_mb=4.0, reloc_phases=False
+        ),
     )
     yield srv
     # a stream whose first message did not parse once left its RPC unfinished and stop() hung

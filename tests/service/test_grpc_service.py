@@ -31,7 +31,8 @@ REPO = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def server(runtime):
-    srv = serve(runtime, port=0, settings=ServerSettings(max_sessions=8, max_queued_frames=4))
+    # every session at relocalization phase 0, as the local reference route (Runtime.new_session)
+    srv = serve(runtime, port=0, settings=ServerSettings(max_sessions=8, max_queued_frames=4, reloc_phases=False))
     yield srv
     srv.stop(grace_s=1)
 
