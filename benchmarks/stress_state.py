@@ -37,6 +37,10 @@ VARIANTS = (
     "head101_e3_4x3",
     "head101_e1_4x3",
     "head102_e3_4x3",
+    "icl_e4_3x2_w540_handheld",
+    "head101_e3_3x2_w540_handheld",
+    "head101_e1_3x2_w540_handheld",
+    "head102_e3_3x2_w540_handheld",
 )
 METHODS = ("ride", "ride_no_state", "robust_scale_spatial")
 METRICS = ("abs_rel", "delta1", "tge")
