@@ -327,10 +327,11 @@ def write_variant(
     gains = exposure_gains(len(seq), photo) if photo is not None else None
     for i in kept:
         rgb = seq.load_rgb(i)
+        depth = seq.load_depth(i) if seq[i].depth_path is not None else None
         if photo is not None:
-            rgb = _photometric_frame(seq, i, rgb, gains[i], photo)
+            rgb = _photometric_frame(seq, i, rgb, depth, gains[i], photo)
         rgb = _apply_window(rgb, window)
-        depth = _apply_window(seq.load_depth(i), window) if seq[i].depth_path is not None else None
+        depth = _apply_window(depth, window) if depth is not None else None
         rgb, depth = _resize(rgb, depth, new_cam.width, new_cam.height)
         writer.add(seq[i].timestamp, np.ascontiguousarray(rgb), depth, seq[i].T_wc)
     writer.close()
@@ -348,12 +349,15 @@ def write_variant(
     return out
 
 
-def _photometric_frame(seq: Sequence, i: int, rgb: np.ndarray, gain: float, photo: Photometry) -> np.ndarray:
-    if photo.exposure_s > 0 and len(seq) > 1:
+def _photometric_frame(
+    seq: Sequence, i: int, rgb: np.ndarray, depth: np.ndarray | None, gain: float, photo: Photometry
+) -> np.ndarray:
+    """Frame i's blur (from its depth, ``depth``), then gain, noise and JPEG."""
+    if photo.exposure_s > 0 and len(seq) > 1 and depth is not None:
         j = i + 1 if i + 1 < len(seq) else i - 1
         dt = abs(seq[j].timestamp - seq[i].timestamp)
         if dt > 0:
-            flow = motion_flow(seq.load_depth(i), seq.camera.K, seq[i].T_wc, seq[j].T_wc)
+            flow = motion_flow(depth, seq.camera.K, seq[i].T_wc, seq[j].T_wc)
             rgb = motion_blur(rgb, flow, photo.exposure_s / dt)
     return apply_photometry(rgb, gain, photo, i)
 
