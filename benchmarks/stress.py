@@ -167,6 +167,7 @@ def run_grid(
 ) -> None:
     jdir = json_dir(cache, label)
     jdir.mkdir(parents=True, exist_ok=True)
+    source_camera = None  # read once, for the rows at another camera's width
     (cache / "logs").mkdir(parents=True, exist_ok=True)
     for r in rows:
         out = jdir / f"{r['name']}.json"
@@ -184,7 +185,7 @@ def run_grid(
         aspect = None if r["aspect"] == "4:3" else r["aspect"]
         scale = 1.0
         if r.get("width"):
-            cam = Sequence(seq).camera
+            cam = source_camera or (source_camera := Sequence(seq).camera)
             scale = r["width"] / fit_window(cam.width, cam.height, aspect).width
         write_variant(seq, folder, every=r["every"], aspect=aspect, scale=scale, photometry=r.get("photometry"))
         t0 = time.monotonic()
